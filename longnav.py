@@ -1,0 +1,1392 @@
+#!/usr/bin/env python3
+"""longnav: LongNav-R1 (horizon-adaptive multi-turn RL for long-horizon navigation) in one file.
+
+The paper fine-tunes a 2B vision-language model in Habitat. Here every idea is kept and every part
+shrunk until it runs on two CPU cores in minutes: a 2.5D pymunk house seen through a raycast camera,
+a tiny multi-turn transformer with a KV cache and online token pruning, a length-balanced imitation
+warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO objective.
+
+    python longnav.py --stage sft     # imitation warm-up, evaluated on held-out houses
+    python longnav.py --stage rl      # HAPO fine-tuning of the SFT checkpoint
+    python longnav.py --stage show    # pictures of a house, a demonstration and what the agent sees
+    python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
+
+Sections, in pipeline order: config, world, camera, environment, demonstrator, model, rollout,
+imitation, HAPO, PPO, loops, CLI. "Eq. (n)" refers to the paper's numbered equations.
+"""
+import argparse
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import struct
+import sys
+import time
+import zlib
+from collections import deque
+from dataclasses import dataclass, field
+from functools import cached_property, lru_cache
+
+import numpy as np
+import pymunk
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# ============================================================================ config
+STAGES = ("show", "bench", "sft", "rl")
+
+
+def _opt(default, help, choices=None, lo=None, hi=None):
+    return field(default=default, metadata=dict(help=help, choices=choices, lo=lo, hi=hi))
+
+
+@dataclass
+class Config:
+    stage: str = _opt("sft", "what to run", STAGES)
+    out: str = _opt("runs", "run folder: demos, checkpoints, metrics, pictures")
+    seed: int = _opt(0, "seed of the whole run (show: the episode to draw)", lo=0)
+    device: str = _opt("auto", "auto (CUDA when present), cpu or cuda", ("auto", "cpu", "cuda"))
+    delta: float = _opt(0.995, "pruning threshold: a visual token is kept if max cosine < delta (1 keeps all)", lo=0.0, hi=1.0)
+    eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)", lo=1)
+    # imitation warm-up (Section IV-C, appendix "SFT")
+    demos: int = _opt(1200, "demonstrations generated on training houses", lo=1)
+    sft_steps: int = _opt(1000, "imitation gradient steps", lo=1)
+    batch: int = _opt(8, "trajectories per imitation step", lo=1)
+    lr: float = _opt(1e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
+    sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for stop bias) or random", ("uniform", "random"))
+    # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
+    episodes: int = _opt(4000, "RL training episodes (the paper's budget)", lo=16)
+    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group) or timestep", ("constant", "trajectory", "timestep"))
+    sigma: float = _opt(30.0, "bandwidth of the timestep kernel, in steps (Eq. 10)", lo=1e-3)
+    gamma: float = _opt(0.95, "discount of the returns G (Eq. 4)", lo=0.0, hi=1.0)
+    group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group)", lo=1, hi=16)
+    reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success (REINFORCE++ row)", ("dense", "sparse"))
+    rl_lr: float = _opt(1e-4, "RL learning rate", lo=0.0)
+    ppo_epochs: int = _opt(2, "passes over each batch of 16 new trajectories", lo=1)
+    eval_every: int = _opt(0, "RL updates between held-out evaluations (0: only before and after)", lo=0)
+    # model (defaults sized for a CPU)
+    d_model: int = _opt(64, "transformer width", lo=8)
+    layers: int = _opt(2, "transformer blocks", lo=1)
+    heads: int = _opt(4, "attention heads", lo=1)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(Config):
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
+                       choices=f.metadata["choices"], help=f.metadata["help"])
+    cfg = Config(**vars(p.parse_args(argv)))
+    for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
+        v, lo, hi = getattr(cfg, f.name), f.metadata["lo"], f.metadata["hi"]
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            p.error(f"--{f.name.replace('_', '-')} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
+    if cfg.d_model % cfg.heads:
+        p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads}")
+    return cfg
+
+
+# ============================================================================ world
+# The paper's task constants (Habitat ObjectNav defaults, Section V and appendix).
+ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
+STOP, FORWARD, LEFT, RIGHT = range(4)
+STEP_M, TURN_DEG, AGENT_R, CAM_H, HFOV_DEG = 0.25, 30, 0.18, 0.88, 79.0
+SUCCESS_M, EVAL_STEPS, RL_STEPS = 1.0, 500, 350
+SLACK, SPL_BONUS = 0.01, 2.5
+# Our house: a grid of square rooms, double walls (one per room, so each side shows its room's
+# colour), a 1 m doorway in the middle of a shared wall.
+ROOM_M, WALL_R, WALL_H, DOOR_M, CELL = 4.0, 0.05, 2.5, 1.0, 0.25
+GRID_SIZES = (3, 4, 5)          # rows and cols each drawn from these
+EXTRA_DOOR = 0.25            # chance of a door on an edge outside the spanning tree (loops)
+FAR_STARTS, FAR_QUANTILE = 0.45, 0.85  # 45 % of episodes: the farthest category, from 85 %+ of its reach
+TRAIN_SEEDS, EVAL_SEEDS = 1_000_000, 0   # episode seeds: training from 10^6 up, evaluation from 0 up
+
+CATEGORIES = ("bed", "sofa", "tv_monitor", "plant", "chair", "toilet")  # the paper's six (HM3D)
+OBJECTS = {  # colour, footprint along x wall-parallel and depth (m), height (m); last five are distractors
+    "bed": ((215, 40, 40), (1.4, 1.0), 0.6), "sofa": ((40, 70, 225), (1.4, 0.6), 0.9),
+    "tv_monitor": ((25, 25, 25), (0.9, 0.3), 1.3), "plant": ((30, 210, 60), (0.4, 0.4), 1.2),
+    "chair": ((250, 145, 0), (0.5, 0.5), 0.9), "toilet": ((250, 250, 250), (0.45, 0.6), 0.8),
+    "table": ((115, 65, 25), (1.0, 0.6), 0.75), "cabinet": ((85, 55, 90), (0.8, 0.4), 1.8),
+    "bathtub": ((175, 215, 240), (1.5, 0.7), 0.6), "counter": ((105, 105, 125), (1.2, 0.6), 0.9),
+    "shelf": ((150, 95, 55), (1.0, 0.35), 2.0),
+}
+ROOM_TYPES = {  # wall colour and what usually stands there: the semantic prior a searcher exploits
+    "bedroom": ((150, 115, 200), {"bed": .9, "tv_monitor": .25, "chair": .3, "plant": .15, "cabinet": .6}),
+    "bathroom": ((80, 170, 205), {"toilet": .95, "plant": .15, "bathtub": .7}),
+    "living_room": ((205, 115, 85), {"sofa": .9, "tv_monitor": .7, "plant": .5, "chair": .2, "table": .6}),
+    "kitchen": ((225, 205, 85), {"chair": .6, "plant": .2, "counter": .9, "table": .4}),
+    "dining_room": ((135, 180, 105), {"chair": .9, "plant": .35, "table": .9}),
+    "office": ((165, 165, 165), {"chair": .8, "tv_monitor": .4, "plant": .25, "sofa": .15, "shelf": .8}),
+    "hallway": ((200, 185, 160), {"plant": .35, "shelf": .3}),
+}
+STRAY = 0.08  # chance per room of one target-category object regardless of priors (priors help, not decide)
+WALLS, OBJS, AGENT = 1, 2, 4  # pymunk collision categories: rays query walls and objects separately
+
+
+@dataclass(frozen=True)
+class Obj:
+    cat: str
+    x: float
+    y: float
+    hx: float  # half extents of the axis-aligned box
+    hy: float
+
+
+@dataclass(frozen=True)
+class House:
+    rows: int
+    cols: int
+    types: tuple      # room type per room, row-major (room r is at row r // cols, column r % cols)
+    doors: tuple      # (room a, room b) pairs
+    walls: tuple      # (x0, y0, x1, y1, room) segments of radius WALL_R
+    objects: tuple    # Obj
+
+    @property
+    def size(self):
+        return self.cols * ROOM_M, self.rows * ROOM_M
+
+    @cached_property
+    def boxes(self):
+        """Every solid as an axis-aligned box (x, y, hx, hy) with a rounding radius: walls are
+        axis-aligned segments of radius WALL_R, objects plain boxes. For vectorised distances."""
+        w = np.array([s[:4] for s in self.walls], float).reshape(-1, 4)
+        walls = np.concatenate([(w[:, :2] + w[:, 2:]) / 2, np.abs(w[:, 2:] - w[:, :2]) / 2], 1)
+        objs = np.array([(o.x, o.y, o.hx, o.hy) for o in self.objects], float).reshape(-1, 4)
+        return np.concatenate([walls, objs]), np.r_[np.full(len(walls), WALL_R), np.zeros(len(objs))]
+
+    def room_at(self, x, y):
+        c, r = min(int(x // ROOM_M), self.cols - 1), min(int(y // ROOM_M), self.rows - 1)
+        return r * self.cols + c
+
+    def room_center(self, r):
+        return ((r % self.cols) + 0.5) * ROOM_M, ((r // self.cols) + 0.5) * ROOM_M
+
+
+def make_house(rng):
+    """A random house: a spanning tree of doors over a grid of rooms plus extra doors (loops),
+    typed rooms, and furniture against the walls placed with room-type priors."""
+    rows, cols = int(rng.choice(GRID_SIZES)), int(rng.choice(GRID_SIZES))
+    n = rows * cols
+    edges = [(r, r + 1) for r in range(n) if r % cols < cols - 1] + [(r, r + cols) for r in range(n - cols)]
+    parent = list(range(n))
+
+    def root(a):
+        while parent[a] != a:
+            a = parent[a]
+        return a
+    doors = []
+    for k in rng.permutation(len(edges)):  # random Kruskal: a spanning tree, then a few loops
+        a, b = edges[k]
+        if root(a) != root(b):
+            parent[root(a)] = root(b)
+            doors.append((a, b))
+        elif rng.random() < EXTRA_DOOR:
+            doors.append((a, b))
+    base = ["living_room", "kitchen", "bathroom", "bedroom"][:n]
+    types = base + list(rng.choice(list(ROOM_TYPES), n - len(base)))
+    types = tuple(str(types[k]) for k in rng.permutation(n))
+
+    walls, objects = [], []
+    for r in range(n):
+        x0, y0 = (r % cols) * ROOM_M, (r // cols) * ROOM_M
+        x1, y1, w = x0 + ROOM_M, y0 + ROOM_M, WALL_R
+        sides = {  # inset wall line, and the neighbour room sharing it
+            "S": ((x0 + w, y0 + w), (x1 - w, y0 + w), r - cols), "N": ((x0 + w, y1 - w), (x1 - w, y1 - w), r + cols),
+            "W": ((x0 + w, y0 + w), (x0 + w, y1 - w), r - 1), "E": ((x1 - w, y0 + w), (x1 - w, y1 - w), r + 1)}
+        door_sides = []
+        for s, (a, b, nb) in sides.items():
+            if (min(r, nb), max(r, nb)) in doors:
+                door_sides.append(s)
+                m = ((a[0] + b[0]) / 2, (a[1] + b[1]) / 2)
+                h = DOOR_M / 2
+                ax, ay = (h, 0) if s in "SN" else (0, h)
+                walls += [(a[0], a[1], m[0] - ax, m[1] - ay, r), (m[0] + ax, m[1] + ay, b[0], b[1], r)]
+            else:
+                walls.append((a[0], a[1], b[0], b[1], r))
+        wishes = [c for c, p in ROOM_TYPES[types[r]][1].items() if rng.random() < p]
+        if rng.random() < STRAY:
+            wishes.append(str(rng.choice(CATEGORIES)))
+        for cat in wishes:
+            o = _place(rng, cat, (x0, y0, x1, y1), door_sides, [o for o in objects])
+            if o is not None:
+                objects.append(o)
+    if not any(o.cat in CATEGORIES for o in objects):  # an episode needs a target
+        return make_house(rng)
+    return House(rows, cols, types, tuple(doors), tuple(walls), tuple(objects))
+
+
+def _place(rng, cat, room, door_sides, others):
+    """Put a box against a random wall of the room, clear of doorways and other furniture."""
+    x0, y0, x1, y1 = room
+    (lw, ld), inner = OBJECTS[cat][1], 2 * WALL_R + 0.02
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    for _ in range(20):
+        s = "SNWE"[rng.integers(4)]
+        hx, hy = (lw / 2, ld / 2) if s in "SN" else (ld / 2, lw / 2)
+        # along the wall: flush into a corner, or at least 0.45 m from the side walls, never a gap
+        # the 0.36 m wide agent could wedge itself into
+        h, lo, hi = (hx, x0, x1) if s in "SN" else (hy, y0, y1)
+        u = rng.choice([lo + inner + h, hi - inner - h, rng.uniform(lo + inner + h + 0.45, hi - inner - h - 0.45)], p=[.2, .2, .6])
+        if s in "SN":
+            x, y = u, (y0 + inner + hy if s == "S" else y1 - inner - hy)
+        else:
+            x, y = (x0 + inner + hx if s == "W" else x1 - inner - hx), u
+        # keep a 1.6 m x 1.2 m zone in front of every doorway free, and 0.45 m between boxes
+        blocked = False
+        for d in door_sides:
+            dx, dy = {"S": (cx, y0), "N": (cx, y1), "W": (x0, cy), "E": (x1, cy)}[d]
+            zx, zy = (0.8, 1.2) if d in "SN" else (1.2, 0.8)
+            blocked |= abs(x - dx) < hx + zx and abs(y - dy) < hy + zy
+        for o in others:
+            blocked |= abs(x - o.x) < hx + o.hx + 0.45 and abs(y - o.y) < hy + o.hy + 0.45
+        if not blocked:
+            return Obj(cat, float(x), float(y), float(hx), float(hy))
+    return None
+
+
+def clearance(house, pts):
+    """Distance from each point (N, 2) to the nearest wall or object surface."""
+    box, radius = house.boxes
+    p = np.asarray(pts, float).reshape(-1, 1, 2)
+    q = np.maximum(np.abs(p - box[None, :, :2]) - box[None, :, 2:], 0)
+    return (np.sqrt((q ** 2).sum(-1)) - radius).min(1)
+
+
+_OFF = np.stack(np.meshgrid(np.arange(-1, 2), np.arange(-1, 2))).reshape(2, 9)  # 3x3 cell offsets
+
+
+class Grid:
+    """Occupancy grid of the agent's centre (cells of CELL m, free if the agent's disc fits) and
+    geodesic distance fields on it (8-connected Dijkstra as a vectorised wavefront). The field is
+    exact along the 8 grid directions; elsewhere it overestimates, by at most 1 / cos(22.5 deg) in
+    the open and up to ~25 % on a steep approach to a doorway (0.25 m cells)."""
+    NEIGH = [(dy, dx, math.hypot(dy, dx) * CELL) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+
+    def __init__(self, house):
+        self.house = house
+        W, H = house.size
+        self.nx, self.ny = int(round(W / CELL)), int(round(H / CELL))
+        cx, cy = np.meshgrid((np.arange(self.nx) + 0.5) * CELL, (np.arange(self.ny) + 0.5) * CELL)
+        self.centers = np.stack([cx, cy], -1)                        # (ny, nx, 2)
+        self.free = self.surface_distance(*house.boxes, AGENT_R) >= AGENT_R
+        # a diagonal move passes closest to solids at its midpoint, a cell corner: it must fit there
+        corners = Grid.__new__(Grid)
+        corners.nx, corners.ny = self.nx + 1, self.ny + 1
+        cx, cy = np.meshgrid(np.arange(self.nx + 1) * CELL, np.arange(self.ny + 1) * CELL)
+        corners.centers = np.stack([cx, cy], -1)
+        corner_free = corners.surface_distance(*house.boxes, AGENT_R) >= AGENT_R
+        f, self.steps = np.pad(self.free, 1), []  # per neighbour: its cost where the move is allowed
+        for dy, dx, cost in self.NEIGH:
+            ok = self.free & f[1 + dy:1 + dy + self.ny, 1 + dx:1 + dx + self.nx]
+            if dy and dx:
+                ok &= corner_free[(dy > 0):(dy > 0) + self.ny, (dx > 0):(dx > 0) + self.nx]
+            self.steps.append((dy, dx, np.where(ok, cost, np.inf)))
+
+    def surface_distance(self, boxes, radii, reach):
+        """Per cell, the distance from its centre to the nearest box surface; exact up to reach
+        (beyond it some cells hold inf). Each box only touches its own window of cells."""
+        d = np.full((self.ny, self.nx), np.inf)
+        for (x, y, hx, hy), r in zip(boxes.tolist(), radii.tolist()):
+            ex, ey = hx + r + reach, hy + r + reach
+            i0, i1 = max(int((x - ex) / CELL), 0), min(int((x + ex) / CELL) + 1, self.nx)
+            j0, j1 = max(int((y - ey) / CELL), 0), min(int((y + ey) / CELL) + 1, self.ny)
+            q = np.maximum(np.abs(self.centers[j0:j1, i0:i1] - (x, y)) - (hx, hy), 0)
+            np.minimum(d[j0:j1, i0:i1], np.sqrt((q ** 2).sum(-1)) - r, out=d[j0:j1, i0:i1])
+        return d
+
+    def field(self, seeds):
+        """Geodesic distance (m) to the nearest seed; seeds: (..., ny, nx) initial values, inf
+        elsewhere. Leading dimensions are independent fields, relaxed together (one numpy op each)."""
+        p = np.full(seeds.shape[:-2] + (self.ny + 2, self.nx + 2), np.inf)
+        d = p[..., 1:-1, 1:-1]
+        d[...] = np.where(self.free, seeds, np.inf)
+        new, tmp = d.copy(), np.empty_like(d)
+        while True:
+            for dy, dx, cost in self.steps:
+                np.add(p[..., 1 + dy:1 + dy + self.ny, 1 + dx:1 + dx + self.nx], cost, out=tmp)
+                np.minimum(new, tmp, out=new)
+            if np.array_equal(new, d):
+                return new
+            d[...] = new
+
+    def field_to(self, pts, reach=0.0):
+        """Field seeded at free cells within reach + 1.5 cells of any point, with their distance."""
+        pts = np.asarray(pts, float).reshape(-1, 2)
+        dist = np.sqrt(((self.centers[None] - pts[:, None, None]) ** 2).sum(-1)).min(0)
+        return self.field(np.where(dist <= reach + 1.5 * CELL, dist, np.inf))
+
+    def lookup(self, fld, pts):
+        """Continuous geodesic distance at points (N, 2): min over the 3x3 free cells around each
+        point of the cell's value plus the straight line to it."""
+        pts = np.asarray(pts, float).reshape(-1, 2)
+        jx = np.floor(pts[:, :1] / CELL).astype(int) + _OFF[0]
+        jy = np.floor(pts[:, 1:] / CELL).astype(int) + _OFF[1]
+        inside = (jx >= 0) & (jx < self.nx) & (jy >= 0) & (jy < self.ny)
+        jx, jy = np.clip(jx, 0, self.nx - 1), np.clip(jy, 0, self.ny - 1)
+        v = np.where(inside, fld[jy, jx], np.inf)
+        return (v + np.sqrt(((self.centers[jy, jx] - pts[:, None]) ** 2).sum(-1))).min(1)
+
+    def is_free(self, pts):
+        pts = np.asarray(pts, float).reshape(-1, 2)
+        ix, iy = np.floor(pts[:, 0] / CELL).astype(int), np.floor(pts[:, 1] / CELL).astype(int)
+        ok = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
+        return ok & self.free[np.clip(iy, 0, self.ny - 1), np.clip(ix, 0, self.nx - 1)]
+
+
+def goal_fields(grid, house, cats):
+    """Per category, the geodesic distance through free space to the surface of its nearest object:
+    seeds are the free cells touching an instance, seeded with their straight distance to it."""
+    box, radius = house.boxes
+    n_walls, seeds = len(house.walls), []
+    for cat in cats:
+        mine = np.r_[np.zeros(n_walls, bool), [o.cat == cat for o in house.objects]]
+        dist = grid.surface_distance(box[mine], radius[mine], AGENT_R + 1.5 * CELL)
+        seeds.append(np.where(dist <= AGENT_R + 1.5 * CELL, dist, np.inf))
+    return grid.field(np.stack(seeds))
+
+
+class Body:
+    """The physical agent: a pymunk dynamic disc of radius AGENT_R that slides along walls.
+
+    Setting a dynamic body's velocity once and stepping tunnels through walls (REFERENCE.md), so the
+    velocity is set inside ``velocity_func`` on every physics sub-step, after the solver's previous
+    contact impulses, and one move is split into sub-steps of 2.5 cm (under the 0.23 m wall+agent
+    radii). Chipmunk integrates positions before velocities, so a move runs SUBSTEPS + 1 steps with
+    the velocity zeroed for the last: the agent then travels exactly STEP_M in free space. A contact
+    found only after a sub-step overlaps by up to 2.5 cm; zero-velocity steps follow until the
+    solver has pushed the agent out (no overlap deeper than 1 mm)."""
+    SUBSTEPS, DT = 10, 0.01
+
+    def __init__(self, house):
+        self.space = pymunk.Space()
+        self.space.collision_slop, self.space.collision_bias = 1e-3, 1e-30  # mm slop, stiff push-out
+        self.shape_of = {}  # pymunk shape -> ("wall", room) or ("obj", index into house.objects)
+        for x0, y0, x1, y1, room in house.walls:
+            s = pymunk.Segment(self.space.static_body, (x0, y0), (x1, y1), WALL_R)
+            s.filter, s.friction = pymunk.ShapeFilter(categories=WALLS), 0.0
+            self.space.add(s)
+            self.shape_of[s] = ("wall", room)
+        for i, o in enumerate(house.objects):
+            v = [(o.x - o.hx, o.y - o.hy), (o.x + o.hx, o.y - o.hy), (o.x + o.hx, o.y + o.hy), (o.x - o.hx, o.y + o.hy)]
+            s = pymunk.Poly(self.space.static_body, v)
+            s.filter, s.friction = pymunk.ShapeFilter(categories=OBJS), 0.0
+            self.space.add(s)
+            self.shape_of[s] = ("obj", i)
+        self.body = pymunk.Body(1.0, float("inf"))  # infinite moment: contacts never spin the agent
+        disc = pymunk.Circle(self.body, AGENT_R)
+        disc.filter, disc.friction = pymunk.ShapeFilter(categories=AGENT), 0.0
+        self._v = pymunk.Vec2d(0, 0)
+        self.body.velocity_func = lambda body, gravity, damping, dt: setattr(body, "velocity", self._v)
+        self.space.add(self.body, disc)
+        self.heading = 0  # in units of TURN_DEG, counter-clockwise from +x: turns stay exact
+
+    @property
+    def pos(self):
+        return float(self.body.position.x), float(self.body.position.y)
+
+    def place(self, x, y, heading):
+        self.body.position, self.body.velocity, self.heading = (x, y), (0, 0), heading % (360 // TURN_DEG)
+        self.space.reindex_shapes_for_body(self.body)
+
+    def act(self, a):
+        if a == LEFT or a == RIGHT:
+            self.heading = (self.heading + (1 if a == LEFT else -1)) % (360 // TURN_DEG)
+        elif a == FORWARD:
+            th = math.radians(self.heading * TURN_DEG)
+            self._v = pymunk.Vec2d(math.cos(th), math.sin(th)) * (STEP_M / (self.SUBSTEPS * self.DT))
+            for k in range(self.SUBSTEPS + 1):
+                if k == self.SUBSTEPS:
+                    self._v = pymunk.Vec2d(0, 0)
+                self.space.step(self.DT)
+            for _ in range(20):  # a contact found in the last sub-steps: let the solver push out
+                if self.depth() < 1e-3:
+                    break
+                self.space.step(self.DT)
+            self.body.velocity = (0, 0)
+
+    def depth(self):
+        """Deepest current overlap of the agent with any solid (m)."""
+        deepest = [0.0]
+        self.body.each_arbiter(lambda arb: deepest.append(max([-p.distance for p in arb.contact_point_set.points] + [0.0])))
+        return max(deepest)
+
+
+# ============================================================================ camera
+IMG_H, IMG_W = 32, 64  # 64 rays (one per column) bound the camera near 5k frames/s on one core;
+#                        32 rows show object heights and slice sizes; 6 KB a frame keeps demos in RAM
+FOCAL = (IMG_W / 2) / math.tan(math.radians(HFOV_DEG) / 2)           # pixels, pinhole camera
+COL_ANGLES = np.arctan((IMG_W / 2 - (np.arange(IMG_W) + 0.5)) / FOCAL)  # column 0 looks left
+CEILING, FLOOR = np.array([205, 200, 190.0]), np.array([95, 85, 75.0])
+_ROWS, _COS = np.arange(IMG_H)[:, None] + 0.5, np.cos(COL_ANGLES)
+_BACKGROUND = np.where(_ROWS < IMG_H / 2, CEILING, FLOOR)[:, None, :].repeat(IMG_W, 1)
+_BOTH, _WALLS_ONLY = pymunk.ShapeFilter(mask=WALLS | OBJS), pymunk.ShapeFilter(mask=WALLS)
+_WALL_RGB = {t: (np.array(c, float), 0.8 * np.array(c, float)) for t, (c, _) in ROOM_TYPES.items()}  # x-facing walls darker
+
+
+def shade(z):
+    return 1.0 / (1.0 + 0.12 * z)  # distance shading: depth cue for a monocular policy
+
+
+def render(body, house):
+    """Raycast 2.5D RGB frame (IMG_H, IMG_W, 3) uint8, and what the camera sees of objects.
+
+    One ray per column from the agent's centre. A ray first queries walls and objects; if it hits an
+    object, a second wall-only query finds the wall behind it, so an object shorter than the wall
+    shows the wall above it. Slice heights use the perpendicular distance (no fish-eye)."""
+    x, y = body.pos
+    th = math.radians(body.heading * TURN_DEG)
+    ray = float(np.hypot(*house.size)) + 1.0
+    ends = np.stack([x + ray * np.cos(th + COL_ANGLES), y + ray * np.sin(th + COL_ANGLES)], 1).tolist()
+    wall_d, wall_rgb = [0.0] * IMG_W, [None] * IMG_W
+    obj_d, obj_h, obj_rgb = [np.inf] * IMG_W, [0.0] * IMG_W, [(0, 0, 0)] * IMG_W
+    seen, q, shape_of = [], body.space.segment_query_first, body.shape_of
+    for c, end in enumerate(ends):
+        hit = q((x, y), end, 0.0, _BOTH)
+        kind, idx = shape_of[hit.shape]
+        if kind == "obj":
+            o = house.objects[idx]
+            obj_d[c], obj_rgb[c], obj_h[c] = hit.alpha * ray, OBJECTS[o.cat][0], OBJECTS[o.cat][2]
+            seen.append((o.cat, hit.point.x, hit.point.y, idx))
+            hit = q((x, y), end, 0.0, _WALLS_ONLY)
+            kind, idx = shape_of[hit.shape]
+        wall_d[c] = hit.alpha * ray
+        wall_rgb[c] = _WALL_RGB[house.types[idx]][abs(hit.normal.x) > 0.5]
+    wall_z = np.maximum(np.array(wall_d) * _COS, 1e-3)   # perpendicular depth: no fish-eye
+    obj_z, obj_h, wall_rgb, obj_rgb = np.array(obj_d) * _COS, np.array(obj_h), np.array(wall_rgb), np.array(obj_rgb, float)
+    img = _BACKGROUND
+    top, bot = IMG_H / 2 - FOCAL * (WALL_H - CAM_H) / wall_z, IMG_H / 2 + FOCAL * CAM_H / wall_z
+    img = np.where(((_ROWS >= top) & (_ROWS < bot))[..., None], (wall_rgb * shade(wall_z)[:, None])[None], img)
+    top, bot = IMG_H / 2 - FOCAL * (obj_h - CAM_H) / obj_z, IMG_H / 2 + FOCAL * CAM_H / obj_z
+    img = np.where(((_ROWS >= top) & (_ROWS < bot))[..., None], (obj_rgb * shade(obj_z)[:, None])[None], img)
+    return img.astype(np.uint8), seen
+
+
+# ============================================================================ environment
+@lru_cache(maxsize=64)
+def episode(seed):
+    """Everything static about an episode seed: the house, its grid, the target category, the goal
+    field, the start pose and the oracle horizon. Cached: RL rolls out each episode group_size times."""
+    rng = np.random.default_rng(seed)
+    house = make_house(rng)
+    grid = Grid(house)
+    cats = sorted({o.cat for o in house.objects if o.cat in CATEGORIES})
+    goals = goal_fields(grid, house, cats)
+    reach = np.where(np.isfinite(goals), goals, 0).max(axis=(1, 2))
+    far = rng.random() < FAR_STARTS  # long horizons by design: the farthest target, far away
+    k = int(np.argmax(reach)) if far else int(rng.integers(len(cats)))
+    cat, goal = cats[k], goals[k]
+    ok = np.argwhere(np.isfinite(goal) & (goal > SUCCESS_M + 0.5))
+    if far:
+        ok = ok[goal[tuple(ok.T)] >= FAR_QUANTILE * reach[k]]
+    iy, ix = ok[rng.integers(len(ok))]
+    start = (float((ix + 0.5) * CELL), float((iy + 0.5) * CELL), int(rng.integers(360 // TURN_DEG)))
+    body = Body(house)
+    body.place(*start)
+    steps = 0
+    while steps < 4 * EVAL_STEPS:  # oracle horizon: 2 x the steps of a shortest-path follower
+        steps += 1
+        a = greedy_action(body, grid, goal, SUCCESS_M - 0.25)
+        if a == STOP:
+            break
+        body.act(a)
+    return house, grid, cat, goal, start, 2 * steps
+
+
+def greedy_action(body, grid, fld, stop_within):
+    """One step down a geodesic field: FORWARD if facing the best of the 12 headings (the one whose
+    0.25 m step lands on the lowest value, among steps the agent's disc sweeps freely), else turn towards
+    it; STOP inside the radius, or inside the success radius when no step gets closer."""
+    x, y = body.pos
+    here = grid.lookup(fld, (x, y))[0]
+    n = 360 // TURN_DEG
+    th = np.radians(np.arange(n) * TURN_DEG)
+    pts = np.stack([x + STEP_M * np.cos(th), y + STEP_M * np.sin(th)], 1)
+    fits = [body.space.segment_query_first((x, y), p, AGENT_R - 0.01, _BOTH) is None for p in pts.tolist()]
+    v = np.where(fits, grid.lookup(fld, pts), np.inf)  # a swept disc: the physics says if it fits
+    if here <= stop_within or (here < SUCCESS_M - 0.1 and v.min() >= here):
+        return STOP
+    turns = np.minimum((np.arange(n) - body.heading) % n, (body.heading - np.arange(n)) % n)
+    h = int(np.argmin(v + 0.02 * turns))  # prefer fewer turns among near-equal steps
+    if h == body.heading:
+        return FORWARD
+    return LEFT if (h - body.heading) % n <= n // 2 else RIGHT
+
+
+class NavEnv:
+    """ObjectNav in a pymunk house, gymnasium-style without gymnasium.
+
+    reset(seed) -> (obs, info); step(action) -> (obs, reward, terminated, truncated, info).
+    obs: {"rgb": (IMG_H, IMG_W, 3) uint8, "instruction": category index}. info: geodesic "distance"
+    to the goal, "success", "spl", "oracle_horizon", "steps". The episode terminates on STOP and is
+    truncated after max_steps. Reward (appendix): r_t = -(d_t - d_{t-1}) - 0.01, plus 2.5 * SPL on
+    the final step, SPL = S * l / max(p, l) with p the path walked and l the shortest path into the
+    success region: the start's geodesic distance minus 1 m (d is the geodesic to the object)."""
+
+    def __init__(self, max_steps=EVAL_STEPS):
+        self.max_steps, self.done = max_steps, True
+
+    def reset(self, seed):
+        self.seed = seed
+        self.house, self.grid, self.category, self.goal, start, self.oracle = episode(seed)
+        self.body = Body(self.house)
+        self.body.place(*start)
+        self.steps, self.path, self.done, self.success = 0, 0.0, False, False
+        self.d = float(self.grid.lookup(self.goal, self.body.pos)[0])
+        self.l = self.d - SUCCESS_M  # shortest path into the success region (Habitat: to a goal view point)
+        return self._obs(), self._info()
+
+    def _obs(self):
+        self.rgb, self.seen = render(self.body, self.house)
+        return {"rgb": self.rgb, "instruction": CATEGORIES.index(self.category)}
+
+    def _info(self):
+        spl = self.success * self.l / max(self.path, self.l)
+        return {"distance": self.d, "success": self.success, "spl": spl,
+                "oracle_horizon": self.oracle, "steps": self.steps}
+
+    def step(self, action):
+        if self.done:
+            raise RuntimeError("step() after the episode ended: call reset() first")
+        if not isinstance(action, (int, np.integer)) or not 0 <= action < len(ACTIONS):
+            raise ValueError(f"action must be an int in 0..3 {ACTIONS}, got {action!r}")
+        before = self.body.pos
+        self.body.act(int(action))
+        self.path += math.dist(before, self.body.pos)
+        d_prev, self.d = self.d, float(self.grid.lookup(self.goal, self.body.pos)[0])
+        self.steps += 1
+        terminated = action == STOP
+        truncated = not terminated and self.steps >= self.max_steps
+        self.success = bool(terminated and self.d <= SUCCESS_M)
+        reward = -(self.d - d_prev) - SLACK                                  # appendix: dense shaping
+        self.done = terminated or truncated
+        info = self._info()
+        if self.done:
+            reward += SPL_BONUS * info["spl"]                                 # appendix: r_T += 2.5 SPL
+        return self._obs(), float(reward), terminated, truncated, info
+
+
+def horizon_bin(h):
+    return "<50" if h < 50 else ("50-200" if h <= 200 else ">200")
+
+
+# ============================================================================ demonstrator
+class Demonstrator:
+    """A searching demonstrator, our stand-in for the paper's human demonstrations.
+
+    It knows the floor plan (rooms, their types, the occupancy grid) but not where objects are. It
+    visits rooms by the room-type prior for the target first and nearest next, scans on entering
+    (the paper's "panoramic scanning"), and only once its own camera shows the target does it plan a
+    path, to the surface points it saw, and STOP inside the success region. Randomness: room
+    choice noise, scan lengths and directions, occasional random turns, the stopping distance."""
+
+    def __init__(self, env, rng):
+        self.env, self.rng = env, rng
+        h = env.house
+        self.prior = [ROOM_TYPES[t][1].get(env.category, 0.0) for t in h.types]
+        self.visited, self.room, self.scan, self.seen_ids, self.target = set(), None, 0, set(), None
+        self.scan_dir, self.stop_within = LEFT, rng.uniform(0.35, 0.85)
+        self.path, self.last, self.points = None, None, []
+
+    def act(self):
+        env, rng = self.env, self.rng
+        new = [(x, y) for c, x, y, i in env.seen if c == env.category and i not in self.seen_ids]
+        if new:  # the target is in view: plan to the surface points actually seen
+            self.seen_ids |= {i for c, x, y, i in env.seen if c == env.category}
+            self.points += new
+            self.target = env.grid.field_to(self.points, reach=AGENT_R)
+        if self.last == env.body.pos or (self.target is None and rng.random() < 0.04):
+            self.last = None  # bumped into something (or a little noise while searching): turn
+            return int(rng.choice([LEFT, RIGHT]))
+        a = self._explore() if self.target is None else greedy_action(env.body, env.grid, self.target, self.stop_within)
+        self.last = env.body.pos if a == FORWARD else None
+        return a
+
+    def _explore(self):
+        env, rng = self.env, self.rng
+        if self.scan > 0:
+            self.scan -= 1
+            return self.scan_dir
+        if self.room is None:
+            todo = [r for r in range(len(self.prior)) if r not in self.visited]
+            if not todo:  # everything visited without a sighting (occlusion): search again
+                self.visited, todo = set(), list(range(len(self.prior)))
+            centers = [env.house.room_center(r) for r in todo]
+            dist = env.grid.lookup(env.grid.field_to([env.body.pos]), centers)  # one field ranks all
+            score = [3 * self.prior[r] - d / ROOM_M + rng.normal(0, 0.3) for r, d in zip(todo, dist)]
+            self.room = todo[int(np.argmax(score))]
+            self.path = env.grid.field_to([env.house.room_center(self.room)])
+        if env.grid.lookup(self.path, env.body.pos)[0] < 0.75:  # arrived: look around
+            self.visited.add(self.room)
+            self.room, self.scan, self.scan_dir = None, int(rng.integers(4, 12)), int(rng.choice([LEFT, RIGHT]))
+            return self._explore()
+        return greedy_action(env.body, env.grid, self.path, -1.0)
+
+
+def demonstrate(seed, max_steps=EVAL_STEPS):
+    """Run the demonstrator on one episode; returns frames, actions, success and the episode's info."""
+    env = NavEnv(max_steps)
+    obs, info = env.reset(seed)
+    demo = Demonstrator(env, np.random.default_rng(seed + 12345))
+    frames, actions, done = [obs["rgb"]], [], False
+    while not done:
+        a = demo.act()
+        obs, r, term, trunc, info = env.step(a)
+        actions.append(a)
+        done = term or trunc
+        if not done:
+            frames.append(obs["rgb"])
+    return dict(frames=np.stack(frames), actions=np.array(actions, np.int64), cat=CATEGORIES.index(env.category),
+                seed=seed, success=info["success"], spl=info["spl"], oracle=info["oracle_horizon"])
+
+
+# ============================================================================ model
+N_PATCH = 8                       # visual tokens per frame: column strips of 8 columns
+PATCH_W = IMG_W // N_PATCH
+START = len(ACTIONS)              # the "previous action" token of the first step
+PRUNE_DIM = (IMG_H // 4) * (PATCH_W // 2) * 3
+SLOT_ACT, SLOT_INSTR = N_PATCH, N_PATCH + 1
+
+
+def prune_features(frames):
+    """The vectors online pruning compares (Eq. 8): each strip's pixels pooled 4 x 2, centred and
+    unit-normalised. The paper compares x_t with cached keys from a frozen vision encoder; our
+    encoder learns from scratch, so we compare its frozen input instead. Masks then depend only
+    on the frames, never on the weights: a trajectory's mask is fixed once recorded."""
+    x = frames.float().div(255).sub(0.5)                                   # (B, H, W, 3)
+    B = x.shape[0]
+    x = x.view(B, IMG_H // 4, 4, N_PATCH, PATCH_W // 2, 2, 3).mean((2, 5))  # (B, H/4, P, W/2P, 3)
+    return F.normalize(x.permute(0, 2, 1, 3, 4).reshape(B, N_PATCH, -1), dim=-1)
+
+
+class Pruner:
+    """Online token pruning (Eq. 7-8) for a batch of episodes: a visual token is kept iff its
+    maximum cosine similarity to the kept visual tokens of earlier steps is below delta. Causal by
+    construction; the first frame is always kept whole; delta >= 1 keeps everything."""
+
+    def __init__(self, rows, delta, max_steps, device="cpu"):
+        self.delta = delta
+        self.hist = torch.zeros(rows, max_steps * N_PATCH + N_PATCH, PRUNE_DIM, device=device)
+        self.n = torch.zeros(rows, dtype=torch.long, device=device)  # kept tokens held per row
+
+    def __call__(self, feats, live):
+        rows = feats.shape[0]
+        if self.delta >= 1.0:
+            return live[:, None].expand(rows, N_PATCH).clone()
+        N = int(self.n.max())
+        keep = torch.ones(rows, N_PATCH, dtype=torch.bool, device=feats.device)
+        if N:
+            sim = feats @ self.hist[:, :N].transpose(1, 2)                       # (B, P, N)
+            sim.masked_fill_(torch.arange(N, device=feats.device) >= self.n[:, None, None], -2.0)
+            keep = sim.amax(-1) < self.delta                                      # Eq. (8)
+        keep &= live[:, None]
+        order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)        # kept first
+        idx = self.n[:, None] + torch.arange(N_PATCH, device=feats.device)
+        self.hist[torch.arange(rows, device=feats.device)[:, None], idx] = feats.gather(1, order[..., None].expand_as(feats))
+        self.n += keep.sum(1)
+        return keep
+
+
+def prune_masks(frames, delta):
+    """The mask a rollout would record for one trajectory's frames (T, H, W, 3)."""
+    p, x = Pruner(1, delta, len(frames)), prune_features(torch.as_tensor(frames))
+    live = torch.ones(1, dtype=torch.bool)
+    return torch.cat([p(x[t:t + 1], live) for t in range(len(frames))]).numpy()
+
+
+class KVCache:
+    """Per-layer keys and values of a batch of conversations, pre-allocated, with one length per
+    row: a step appends only its own (kept) tokens and attends to everything before (Eq. 2)."""
+
+    def __init__(self, layers, rows, capacity, heads, head_dim, device):
+        self.k = torch.zeros(layers, rows, capacity, heads, head_dim, device=device)
+        self.v = torch.zeros_like(self.k)
+        self.n = torch.zeros(rows, dtype=torch.long, device=device)
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block; with a cache, writes the new keys/values at idx first."""
+
+    def __init__(self, d, heads):
+        super().__init__()
+        self.heads = heads
+        self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
+        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
+
+    def forward(self, x, mask, cache=None, layer=0, idx=None):
+        B, S, d = x.shape                                          # mask: (B, S, L), None = causal
+        q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.heads, d // self.heads).unbind(2)
+        if cache is not None:
+            rows = torch.arange(B, device=x.device)[:, None]
+            cache.k[layer][rows, idx], cache.v[layer][rows, idx] = k, v
+            k, v = cache.k[layer][:, :mask.shape[-1]], cache.v[layer][:, :mask.shape[-1]]
+        y = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
+                                           attn_mask=None if mask is None else mask[:, None], is_causal=mask is None)
+        x = x + self.proj(y.transpose(1, 2).reshape(B, S, d))
+        return x + self.mlp(self.ln2(x))
+
+
+class Policy(nn.Module):
+    """A tiny decoder-only VLA. An episode is one conversation (Eq. 2): the instruction token, then
+    per step t the kept visual tokens f_t of frame v_t (Eq. 6-8) and the token e_{t-1} of the
+    previous action. The action distribution (Eq. 9) is read at e_{t-1}, the step's last token, so
+    it sees the current frame. Each token carries its step index (sinusoidal) and its slot (which
+    strip, action or instruction), so removing pruned tokens never changes what the rest mean."""
+
+    def __init__(self, d_model=64, layers=2, heads=4, max_steps=EVAL_STEPS):
+        super().__init__()
+        self.dims = dict(d_model=d_model, layers=layers, heads=heads)
+        self.patch = nn.Linear(IMG_H * PATCH_W * 3, d_model)           # E: a strip -> a visual token
+        self.act = nn.Embedding(len(ACTIONS) + 1, d_model)             # D: previous action (or START)
+        self.instr = nn.Embedding(len(CATEGORIES), d_model)
+        self.slot = nn.Embedding(N_PATCH + 2, d_model)
+        t = torch.arange(max_steps + 1)[:, None] / 10_000 ** (torch.arange(0, d_model, 2) / d_model)
+        self.register_buffer("steppos", torch.cat([t.sin(), t.cos()], 1), persistent=False)
+        self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
+        self.ln, self.head = nn.LayerNorm(d_model), nn.Linear(d_model, len(ACTIONS))
+
+    def tokens(self, frames, prev, t, keep, cat):
+        """Tokens of N steps (N, P + 2, d) and their validity: [instruction (valid at t = 0 only),
+        P visual tokens (valid where kept), previous action]."""
+        N = frames.shape[0]
+        strips = frames.float().div(255).view(N, IMG_H, N_PATCH, PATCH_W, 3).transpose(1, 2).reshape(N, N_PATCH, -1)
+        s = self.slot.weight
+        x = torch.cat([(self.instr(cat) + s[SLOT_INSTR])[:, None],
+                       self.patch(strips) + s[:N_PATCH],                         # x_t = E(v_t), Eq. (6)
+                       (self.act(prev) + s[SLOT_ACT])[:, None]], 1)             # e_{t-1} = D(a_{t-1})
+        valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
+        return x + self.steppos[t][:, None], valid
+
+    def trunk(self, x, mask, cache=None, idx=None):
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, mask, cache, i, idx)
+        return self.head(self.ln(x))
+
+    def new_cache(self, rows, max_steps):
+        d, h = self.dims["d_model"], self.dims["heads"]
+        cap = 1 + max_steps * (N_PATCH + 1) + N_PATCH + 2
+        return KVCache(len(self.blocks), rows, cap, h, d // h, self.steppos.device)
+
+    @torch.no_grad()
+    def step(self, cache, frames, prev, t, keep, cat, live):
+        """One rollout step for a batch: feed only each row's new (kept) tokens, compacted to the
+        left, attend to the cache, return the action logits (B, 4) read at e_{t-1}."""
+        x, valid = self.tokens(frames, prev, t, keep, cat)
+        valid &= live[:, None]
+        k = valid.sum(1)
+        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)
+        S = int(k.max())
+        x = x.gather(1, order[:, :S, None].expand(-1, -1, x.shape[-1]))
+        idx = cache.n[:, None] + torch.arange(S, device=x.device)                # where they go
+        mask = torch.arange(int(idx.max()) + 1, device=x.device) <= idx[:, :, None]  # causal, per row
+        logits = self.trunk(x, mask, cache, idx)
+        cache.n += k
+        return logits[torch.arange(len(k)), (k - 1).clamp(min=0)]
+
+    def forward(self, episodes):
+        """One causal pass over whole recorded episodes (teacher forcing, PPO), each with its own
+        kept-token mask. Returns per-token logits (B, L, 4) and the positions (B, L) of action
+        tokens: the rows of which are the per-step action logits, in step order."""
+        seqs = []
+        for e in episodes:
+            T = len(e["actions"])
+            dev = self.steppos.device
+            acts = torch.as_tensor(e["actions"], device=dev)
+            prev = torch.cat([torch.tensor([START], device=dev), acts[:-1]])
+            x, valid = self.tokens(torch.as_tensor(e["frames"], device=dev), prev, torch.arange(T, device=dev),
+                                   torch.as_tensor(e["keep"], device=dev), torch.full((T,), e["cat"], device=dev))
+            is_act = torch.zeros_like(valid)
+            is_act[:, -1] = True
+            valid = valid.flatten()
+            seqs.append((x.flatten(0, 1)[valid], is_act.flatten()[valid]))
+        L = max(len(x) for x, _ in seqs)
+        x = torch.stack([F.pad(x, (0, 0, 0, L - len(x))) for x, _ in seqs])
+        is_act = torch.stack([F.pad(a, (0, L - len(a))) for _, a in seqs])
+        # Sequences are right-padded, so the causal mask alone hides every padding key from every
+        # real query (padding only ever follows): SDPA's fused causal kernel, no explicit mask.
+        return self.trunk(x, None), is_act
+
+
+# ============================================================================ rollout
+@torch.no_grad()
+def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=None):
+    """Batched multi-turn rollout: up to `rows` episodes step together, one forward per step for all
+    of them; a finished row takes the next seed. Actions are sampled from the policy (seeded by
+    gen). Returns one dict per seed: actions, log-probs, rewards, success, SPL, ...; with record,
+    also the frames and kept-token masks that make the one-pass recomputation exact."""
+    policy.eval()
+    dev = policy.steppos.device
+    B = min(rows, len(seeds))
+    envs, cur, out = [NavEnv(max_steps) for _ in range(B)], [None] * B, [None] * len(seeds)
+    todo = deque(enumerate(seeds))
+    cache, pruner = policy.new_cache(B, max_steps), Pruner(B, delta, max_steps, dev)
+    frames = np.zeros((B, IMG_H, IMG_W, 3), np.uint8)
+    prev, t, cat = (torch.zeros(B, dtype=torch.long, device=dev) for _ in range(3))
+    progress = Progress(len(seeds), label, "episodes") if label else None
+
+    def start(r):
+        cur[r] = None
+        if todo:
+            i, s = todo.popleft()
+            obs, info = envs[r].reset(s)
+            cache.n[r], pruner.n[r], t[r], prev[r], cat[r] = 0, 0, 0, START, obs["instruction"]
+            frames[r] = obs["rgb"]
+            cur[r] = dict(index=i, seed=s, cat=obs["instruction"], oracle=info["oracle_horizon"], frames=[],
+                          keep=[], actions=[], logp=[], rewards=[], dist=[info["distance"]])
+    for r in range(B):
+        start(r)
+    done = 0
+    while any(c is not None for c in cur):
+        live = torch.tensor([c is not None for c in cur], device=dev)
+        fr = torch.from_numpy(frames).to(dev)
+        keep = pruner(prune_features(fr), live)
+        logp = F.log_softmax(policy.step(cache, fr, prev, t, keep, cat, live).float(), -1).cpu()
+        a = torch.multinomial(logp.exp(), 1, generator=gen)[:, 0]
+        for r, c in enumerate(cur):
+            if c is None:
+                continue
+            if record:
+                c["frames"].append(frames[r].copy())
+                c["keep"].append(keep[r].cpu().numpy())
+            obs, rew, term, trunc, info = envs[r].step(int(a[r]))
+            c["actions"].append(int(a[r]))
+            c["logp"].append(float(logp[r, a[r]]))
+            c["rewards"].append(rew)
+            c["dist"].append(info["distance"])
+            if term or trunc:
+                c.update(success=info["success"], spl=info["spl"], steps=info["steps"])
+                out[c.pop("index")] = {k: np.array(v) if isinstance(v, list) else v for k, v in c.items()}
+                done += 1
+                start(r)
+                if progress:
+                    progress.update(done, SR=100 * np.mean([o["success"] for o in out if o is not None]))
+            else:
+                frames[r], prev[r], t[r] = obs["rgb"], int(a[r]), t[r] + 1
+    return out
+
+
+def summarize(episodes):
+    """SR and SPL (percent), overall and per oracle-horizon bin, as the paper's multi-turn table."""
+    def m(eps):
+        n = len(eps)
+        return dict(sr=100 * float(np.mean([e["success"] for e in eps])) if n else 0.0,
+                    spl=100 * float(np.mean([e["spl"] for e in eps])) if n else 0.0, episodes=n)
+    out = m(episodes)
+    out["bins"] = {b: m([e for e in episodes if horizon_bin(e["oracle"]) == b]) for b in ("<50", "50-200", ">200")}
+    return out
+
+
+def evaluate(policy, cfg, label):
+    gen = torch.Generator().manual_seed(cfg.seed)
+    eps = rollout(policy, list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)), EVAL_STEPS, cfg.delta, gen,
+                  rows=32, label=f"eval {label}")
+    return summarize(eps)
+
+
+def table(rows):
+    """Print rows of (name, summary) in the shape of the paper's Table (multi-turn)."""
+    head = f"{'':<22}{'Overall':>14}{'<50':>14}{'50-200':>14}{'>200':>14}"
+    lines = [head, f"{'':<22}" + "      SR   SPL" * 4]
+    for name, m in rows:
+        cells = [m] + [m["bins"][b] for b in ("<50", "50-200", ">200")]
+        lines.append(f"{name:<22}" + "".join(f"  {c['sr']:6.1f}{c['spl']:6.1f}" for c in cells))
+    n = rows[0][1]
+    lines.append(f"{'episodes':<22}" + "".join(f"{c['episodes']:>14}" for c in [n] + [n["bins"][b] for b in ("<50", "50-200", ">200")]))
+    print("\n".join(lines))
+
+
+# ============================================================================ imitation
+def make_demos(cfg):
+    """Demonstrations on training houses, generated once (two processes) and cached in the run
+    folder under a key of everything they depend on."""
+    seeds = [TRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(cfg.demos)]
+    src = open(__file__).read()   # the world, camera and demonstrator sections define the demos
+    world = src[src.index("# " + "=" * 76 + " world"):src.index("# " + "=" * 76 + " model")]
+    key = hashlib.sha1(f"{seeds[0]} {len(seeds)} {world}".encode()).hexdigest()[:10]
+    path = os.path.join(cfg.out, f"demos-{key}.npz")
+    if os.path.exists(path):
+        try:
+            z = np.load(path)
+            ends = np.cumsum(z["lengths"])
+            print(f"loaded {len(ends)} demonstrations from {path}")
+            return [dict(frames=f, actions=a, cat=int(c)) for f, a, c in
+                    zip(np.split(z["frames"], ends[:-1]), np.split(z["actions"], ends[:-1]), z["cats"])]
+        except Exception as e:  # a torn or foreign file: make it again
+            print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
+    import multiprocessing
+    demos, progress = [], Progress(len(seeds), "demos", "demos")
+    with multiprocessing.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
+        for d in pool.imap(demonstrate, seeds, chunksize=4):
+            demos.append(d)
+            progress.update(len(demos), success=100 * np.mean([x["success"] for x in demos]))
+    lengths = np.array([len(d["actions"]) for d in demos])
+    save_atomic(path, lambda f: np.savez(f, frames=np.concatenate([d["frames"] for d in demos]), lengths=lengths,
+                                         actions=np.concatenate([d["actions"] for d in demos]),
+                                         cats=np.array([d["cat"] for d in demos])))
+    print(f"demonstrator: {100 * np.mean([d['success'] for d in demos]):.1f} % success, "
+          f"{lengths.mean():.0f} steps on average; cached in {path}")
+    return [dict(frames=d["frames"], actions=d["actions"], cat=d["cat"]) for d in demos]
+
+
+class LengthSampler:
+    """Which demonstrations go into a batch. "uniform" (appendix, SFT data curation): pick a length
+    bin of 50 steps uniformly, then a demo inside it, so long searches weigh as much as short ones
+    and the policy does not learn to stop at the typical length. "random": uniform over demos."""
+
+    def __init__(self, lengths, mode, rng, width=50):
+        self.rng, self.mode, self.n = rng, mode, len(lengths)
+        bins = np.asarray(lengths) // width
+        self.bins = [np.flatnonzero(bins == b) for b in np.unique(bins)]
+
+    def __call__(self, k):
+        if self.mode == "random":
+            return self.rng.integers(self.n, size=k)
+        return np.array([b[self.rng.integers(len(b))] for b in (self.bins[i] for i in self.rng.integers(len(self.bins), size=k))])
+
+
+def il_loss(logits, targets, is_act):
+    """Eq. (12): negative log-likelihood of the demonstrated actions, only at action tokens."""
+    return F.cross_entropy(logits[is_act], targets[is_act])
+
+
+# ============================================================================ HAPO
+def discounted_returns(r, gamma):
+    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 4)."""
+    G, acc = np.zeros(len(r)), 0.0
+    for t in range(len(r) - 1, -1, -1):
+        acc = r[t] + gamma * acc
+        G[t] = acc
+    return G
+
+
+def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma=0.95, loo=True,
+                    outcome=False, norm="batch"):
+    """Horizon-adaptive advantages (Eq. 4, 5, 10, 13) for the last n_new trajectories of a buffer.
+
+    The baseline V(s_t^i) is a kernel regression of returns over the buffer (Eq. 5): the feature f
+    of a step is a discrete bin (its time step t for the Gaussian `timestep` kernel, Eq. 10; its
+    episode for the `trajectory` kernel, GRPO's group; one bin for `constant`, sigma = inf), so the
+    sums over (j, t') collapse into per-bin totals S and counts N, and leave-one-out (j != i)
+    subtracts trajectory i's own samples: cost (steps) x (bins), no loop over pairs. Regression
+    samples are every step (G_t', f(s_t')) or, with outcome=True, one per trajectory (G_0, f(s_0)).
+    Where no other sample carries weight (a lone trajectory, an unmatched group) V = 0: the plain
+    return, as verl's RLOO does for a group of one.
+
+    Normalisation of A = G - V over the n_new trajectories: "batch" whitens over every step (Eq.
+    13, REINFORCE++, verl's unbiased variance, eps 1e-8); "group" standardises per episode group
+    with each trajectory counted once (GRPO: unbiased std, eps 1e-6); "none". One difference from
+    verl: without leave-one-out a lone trajectory is its own group's baseline, so its advantage is
+    0 (no comparison, no signal), where verl's GRPO passes the raw score (mean 0, std 1). Special cases, proved in the tests: constant + batch = REINFORCE++; trajectory +
+    outcome + no leave-one-out + group = GRPO; trajectory + outcome + leave-one-out + none = RLOO.
+    Returns (advantages, returns G, baselines V) for the new trajectories, one array each."""
+    G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (4)
+    lens = np.array([len(g) for g in G])
+    if kernel == "timestep":
+        ts = np.arange(lens.max())
+        K = np.exp(-(ts[:, None] - ts[None]) ** 2 / (2 * sigma ** 2))                # Eq. (10)
+        feat = [np.arange(n) for n in lens]
+    elif kernel == "trajectory":
+        _, gid = np.unique(np.asarray(groups), return_inverse=True)
+        K, feat = np.eye(gid.max() + 1), [np.full(n, g) for n, g in zip(lens, gid)]
+    elif kernel == "constant":
+        K, feat = np.ones((1, 1)), [np.zeros(n, int) for n in lens]
+    else:
+        raise ValueError(f"unknown kernel {kernel!r}")
+    xs = [f[:1] for f in feat] if outcome else feat                                  # sample features
+    ys = [g[:1] for g in G] if outcome else G                                        # sample targets
+    S = np.bincount(np.concatenate(xs), np.concatenate(ys), minlength=len(K))
+    N = np.bincount(np.concatenate(xs), minlength=len(K)).astype(float)
+    A, V = [], []
+    for i in range(len(G) - n_new, len(G)):
+        Kq = K[feat[i]]                                                               # (T_i, bins)
+        num, den = Kq @ S, Kq @ N
+        if loo:                                                                       # j != i
+            num, den = num - Kq[:, xs[i]] @ ys[i], den - Kq[:, xs[i]].sum(1)
+        v = np.where(den > 1e-12, num / np.maximum(den, 1e-300), 0.0)                # Eq. (5)
+        V.append(v)
+        A.append(G[i] - v)                                                            # Eq. (4)
+    if norm == "batch":                                                               # Eq. (13)
+        flat = np.concatenate(A)
+        var = flat.var(ddof=1) if len(flat) > 1 else 0.0
+        A = [(a - flat.mean()) / np.sqrt(var + 1e-8) for a in A]
+    elif norm == "group":
+        g_new = np.asarray(groups)[len(G) - n_new:]
+        for g in np.unique(g_new):
+            mine = np.flatnonzero(g_new == g)
+            if len(mine) < 2:
+                continue
+            w = np.concatenate([np.full(len(A[i]), 1 / len(A[i])) for i in mine])  # each trajectory once
+            a = np.concatenate([A[i] for i in mine])
+            mean = (w * a).sum() / len(mine)
+            std = np.sqrt((w * (a - mean) ** 2).sum() / (len(mine) - 1))
+            for i in mine:
+                A[i] = (A[i] - mean) / (std + 1e-6)
+    elif norm != "none":
+        raise ValueError(f"unknown normalisation {norm!r}")
+    return A, G[len(G) - n_new:], V
+
+
+# ============================================================================ PPO
+CLIP_LOW, CLIP_HIGH, DUAL_CLIP, KL_BETA = 0.2, 0.28, 3.0, 1e-3       # appendix "RL implementation"
+COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
+ROLLOUT_BATCH, BUFFER = 16, 256                                       # new trajectories; baseline pool
+
+
+def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_ratio=COV_RATIO):
+    """The HAPO objective (Eq. 13) as a loss, over the valid steps of a batch of trajectories.
+
+    rho = pi_theta / pi_old (the policy that collected the rollout; the reference only enters the
+    KL); asymmetric clip [1 - 0.2, 1 + 0.28]; dual clip: for A < 0 the loss is capped at -3 A; full
+    KL(pi_theta || pi_ref) over the four actions, beta = 0.001; ClipCov: among steps whose ratio is
+    not clipped and whose covariance (A - mean A)(logp - mean logp) lies in (lb, ub), a random
+    ratio of them gets no gradient (at least one). weight holds 1 / (B |tau_i|) per step, so the
+    sum is Eq. 13's mean over each trajectory, then over trajectories."""
+    logp_all = F.log_softmax(logits, -1)
+    logp = logp_all.gather(1, actions[:, None])[:, 0]
+    ratio = torch.exp(torch.clamp(logp - logp_old, -20, 20))
+    l1, l2 = -adv * ratio, -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)
+    clipped = l2 > l1
+    pg = torch.maximum(l1, l2)
+    pg = torch.where(adv < 0, torch.minimum(pg, -DUAL_CLIP * adv), pg)               # dual clip
+    chosen = torch.zeros_like(clipped)
+    if cov_ratio > 0:
+        lp = logp.detach()
+        cov = (adv - adv.mean()) * (lp - lp.mean())
+        cand = torch.nonzero(~clipped & (cov > COV_LB) & (cov < COV_UB))[:, 0]
+        k = max(1, int(cov_ratio * len(adv)))
+        chosen[cand[torch.randperm(len(cand), generator=gen)[:k]]] = True
+    pg = pg * (~chosen)                                                               # ClipCov
+    kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                            # full KL
+    loss = (weight * (pg + KL_BETA * kl)).sum()
+    stats = dict(kl=float(kl.mean()), clip_frac=float(clipped.float().mean()), cov_frac=float(chosen.float().mean()),
+                 entropy=float(-(logp_all.exp() * logp_all).sum(-1).mean()))
+    return loss, stats
+
+
+# ============================================================================ loops
+class Progress:
+    """A line every few seconds: done/total, metrics, throughput and ETA."""
+
+    def __init__(self, total, label, unit, every=3.0):
+        self.total, self.label, self.unit, self.every = total, label, unit, every
+        self.t0 = self.last = time.time()
+
+    def update(self, done, **metrics):
+        now = time.time()
+        if now - self.last < self.every and done < self.total:
+            return
+        self.last, rate = now, done / max(now - self.t0, 1e-9)
+        eta = (self.total - done) / max(rate, 1e-9)
+        shown = " ".join(f"{k} {v:.3g}" for k, v in metrics.items())
+        print(f"[{self.label}] {done}/{self.total} {shown} | {rate:.3g} {self.unit}/s | ETA {eta:.0f}s", flush=True)
+
+
+def save_atomic(path, write):
+    """Write through a temporary file and rename: an interrupted run never leaves a torn file."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        write(f)
+    os.replace(tmp, path)
+
+
+def log_metrics(path, record):
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def finish(stage, summary, metrics_path=None):
+    """Every stage ends with one JSON line of its headline figures (also the metrics file's last)."""
+    summary = {"stage": stage, **summary}
+    if metrics_path:
+        log_metrics(metrics_path, summary)
+    print(json.dumps(summary))
+    return summary
+
+
+def save_checkpoint(path, policy, opt, cfg, **extra):
+    state = dict(model=policy.state_dict(), dims=policy.dims, optimizer=opt.state_dict(), config=dataclasses.asdict(cfg), **extra)
+    save_atomic(path, lambda f: torch.save(state, f))
+
+
+def load_checkpoint(path, device, make_with):
+    """(policy, checkpoint dict); a missing or corrupt file is one clear error line."""
+    if not os.path.exists(path):
+        sys.exit(f"error: no checkpoint at {path}; make it with: {make_with}")
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+        policy = Policy(**ck["dims"]).to(device)
+        policy.load_state_dict(ck["model"])
+    except Exception as e:
+        sys.exit(f"error: {path} is not a readable longnav checkpoint ({type(e).__name__}: {str(e)[:120]}); "
+                 f"delete it and run: {make_with}")
+    return policy, ck
+
+
+def pick_device(name):
+    if name == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda asked for, but torch sees no CUDA device")
+    return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def stage_sft(cfg, device):
+    torch.manual_seed(cfg.seed)
+    demos = make_demos(cfg)
+    for d in demos:  # the masks the policy would have recorded, given the frames (weights-free)
+        d["keep"] = prune_masks(d["frames"], cfg.delta)
+    kept = np.mean(np.concatenate([d["keep"][1:].ravel() for d in demos]))
+    policy = Policy(cfg.d_model, cfg.layers, cfg.heads).to(device)
+    print(f"policy: {sum(p.numel() for p in policy.parameters()):,} parameters; delta {cfg.delta} keeps "
+          f"{100 * kept:.0f} % of visual tokens after the first frame")
+    ck_path, metrics = os.path.join(cfg.out, "sft.pt"), os.path.join(cfg.out, "sft.jsonl")
+    open(metrics, "w").close()
+    t0 = time.time()
+    untrained = evaluate(policy, cfg, "untrained")
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.sft_steps)  # linear decay
+    sampler = LengthSampler([len(d["actions"]) for d in demos], cfg.sampling, np.random.default_rng(cfg.seed))
+    progress, losses, step = Progress(cfg.sft_steps, "sft", "steps"), [], 0
+    try:
+        for step in range(1, cfg.sft_steps + 1):
+            policy.train()
+            batch = [demos[i] for i in sampler(cfg.batch)]
+            logits, is_act = policy(batch)
+            targets = torch.zeros(is_act.shape, dtype=torch.long, device=device)
+            targets[is_act] = torch.as_tensor(np.concatenate([d["actions"] for d in batch]), device=device)
+            loss = il_loss(logits, targets, is_act)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            losses.append(loss.item())
+            tokens = int(is_act.shape[0] * is_act.shape[1])
+            log_metrics(metrics, dict(step=step, loss=loss.item(), tokens=tokens, lr=sched.get_last_lr()[0]))
+            progress.update(step, loss=np.mean(losses[-20:]))
+    except KeyboardInterrupt:
+        save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
+        sys.exit(f"\ninterrupted at step {step}: checkpoint saved to {ck_path}")
+    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
+    trained = evaluate(policy, cfg, "sft")
+    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + cfg.eval_episodes - 1}), SR / SPL in %:")
+    table([("No Training", untrained), (f"SFT ({cfg.sampling})", trained)])
+    print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
+    return finish("sft", dict(untrained=untrained, trained=trained, loss_first=losses[0], loss_last=float(np.mean(losses[-20:])),
+                              seconds=round(time.time() - t0, 1)), metrics)
+
+
+def stage_rl(cfg, device):
+    torch.manual_seed(cfg.seed)
+    sft_path = os.path.join(cfg.out, "sft.pt")
+    policy, _ = load_checkpoint(sft_path, device, f"python longnav.py --stage sft --out {cfg.out}")
+    ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT reference
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.rl_lr, weight_decay=0.0)
+    name = f"rl-{cfg.kernel}" + (f"-s{cfg.sigma:g}" if cfg.kernel == "timestep" else "") + ("-sparse" if cfg.reward == "sparse" else "")
+    ck_path, metrics = os.path.join(cfg.out, name + ".pt"), os.path.join(cfg.out, name + ".jsonl")
+    open(metrics, "w").close()
+    t0 = time.time()
+    before = evaluate(policy, cfg, "sft")
+    rng, gen = np.random.default_rng(cfg.seed + 1), torch.Generator().manual_seed(cfg.seed + 1)
+    buffer, ve = deque(maxlen=BUFFER), {"all": [], "t<200": [], "t>=200": []}
+    updates, evals = cfg.episodes // ROLLOUT_BATCH, []
+    progress, u = Progress(updates, "rl", "updates"), 0
+    try:
+        for u in range(1, updates + 1):
+            ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // cfg.group_size)
+            seeds = [int(s) for s in np.repeat(ep, cfg.group_size)][:ROLLOUT_BATCH]
+            seeds += [int(s) for s in ep[:ROLLOUT_BATCH - len(seeds)]]
+            trajs = rollout(policy, seeds, RL_STEPS, cfg.delta, gen, rows=ROLLOUT_BATCH, record=True)
+            for tr in trajs:
+                if cfg.reward == "sparse":  # the paper's REINFORCE++ row: 1/0 outcome reward
+                    tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
+                buffer.append((tr["rewards"], tr["seed"]))
+            A, G, V = hapo_advantages([b[0] for b in buffer], [b[1] for b in buffer], len(trajs), cfg.kernel,
+                                      cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch")
+            for g, v in zip(G, V):
+                err, t = np.abs(g - v), np.arange(len(g))
+                ve["all"] += err.tolist()
+                ve["t<200"] += err[t < 200].tolist()
+                ve["t>=200"] += err[t >= 200].tolist()
+            with torch.no_grad():
+                ref_logits, is_act = ref(trajs)
+                ref_logp = F.log_softmax(ref_logits[is_act], -1)
+            lens = [len(tr["actions"]) for tr in trajs]
+            offs = np.r_[0, np.cumsum(lens)]
+            stats = []
+            policy.train()
+            for _ in range(cfg.ppo_epochs):
+                for mb in np.array_split(rng.permutation(len(trajs)), 4):
+                    batch = [trajs[i] for i in mb]
+                    logits, is_act = policy(batch)
+                    cat = lambda xs: torch.as_tensor(np.concatenate(xs), dtype=torch.float32, device=device)
+                    loss, s = ppo_loss(logits[is_act], torch.as_tensor(np.concatenate([b["actions"] for b in batch]), device=device),
+                                       cat([b["logp"] for b in batch]), cat([A[i] for i in mb]),
+                                       torch.cat([ref_logp[offs[i]:offs[i + 1]] for i in mb]),
+                                       cat([np.full(lens[i], 1 / (len(mb) * lens[i])) for i in mb]), gen)
+                    opt.zero_grad()
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+                    opt.step()
+                    stats.append(dict(loss=loss.item(), **s))
+            rec = dict(update=u, episodes=u * ROLLOUT_BATCH, sr=100 * float(np.mean([t["success"] for t in trajs])),
+                       ret=float(np.mean([t["rewards"].sum() for t in trajs])), steps=float(np.mean(lens)),
+                       ve=float(np.mean(np.concatenate([np.abs(g - v) for g, v in zip(G, V)]))),
+                       **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
+            log_metrics(metrics, rec)
+            progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"], ent=rec["entropy"])
+            if cfg.eval_every and u % cfg.eval_every == 0 and u < updates:
+                evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
+                log_metrics(metrics, dict(eval=evals[-1]))
+    except KeyboardInterrupt:
+        save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
+        sys.exit(f"\ninterrupted at update {u}: checkpoint saved to {ck_path}")
+    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
+    after = evaluate(policy, cfg, name)
+    label = {"constant": "HAPO (sigma=inf)", "trajectory": "HAPO (per-traj)", "timestep": f"HAPO (sigma={cfg.sigma:g})"}[cfg.kernel]
+    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + cfg.eval_episodes - 1}), SR / SPL in %:")
+    table([("SFT", before), (label + (" sparse" if cfg.reward == "sparse" else ""), after)])
+    value_error = {k: float(np.mean(v)) if v else None for k, v in ve.items()}
+    print(f"value error |G - V|: " + ", ".join(f"{k} {v:.3f}" if v is not None else f"{k} -" for k, v in value_error.items()))
+    print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
+    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma, reward=cfg.reward, before=before, after=after,
+                             value_error=value_error, episodes=u * ROLLOUT_BATCH, evals=evals,
+                             seconds=round(time.time() - t0, 1)), metrics)
+
+
+def write_png(path, img):
+    """RGB uint8 (H, W, 3) to PNG with zlib and struct only."""
+    h, w, _ = img.shape
+    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+           + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+    save_atomic(path, lambda f: f.write(png))
+
+
+def draw_map(house, path, cat, px=20):
+    """Top-down picture: rooms tinted by type, walls, objects (targets framed), the path walked
+    (dark to light), start (black disc) and end (white disc)."""
+    W, H = house.size
+    img = np.zeros((int(H * px), int(W * px), 3))
+    ys, xs = (np.mgrid[0:img.shape[0], 0:img.shape[1]] + 0.5) / px
+    for r, t in enumerate(house.types):
+        x0, y0 = (r % house.cols) * ROOM_M, (r // house.cols) * ROOM_M
+        img[(xs >= x0) & (xs < x0 + ROOM_M) & (ys >= y0) & (ys < y0 + ROOM_M)] = 0.45 * np.array(ROOM_TYPES[t][0]) + 120
+    box, radius = house.boxes
+    for (x, y, hx, hy), r, i in zip(box, radius, range(len(box))):
+        d = np.hypot(np.maximum(np.abs(xs - x) - hx, 0), np.maximum(np.abs(ys - y) - hy, 0)) - r
+        if i >= len(house.walls) and house.objects[i - len(house.walls)].cat == cat:
+            img[(d <= 0.12) & (d > 0)] = 255                                      # frame the targets
+        img[d <= 0] = OBJECTS[house.objects[i - len(house.walls)].cat][0] if i >= len(house.walls) else 30
+    for k, (x, y) in enumerate(path):
+        g = 60 + 195 * k / max(len(path) - 1, 1)
+        img[np.hypot(xs - x, ys - y) < 0.07] = (g, 30, 255 - g)
+    for (x, y), c in ((path[0], 0), (path[-1], 255)):
+        img[np.hypot(xs - x, ys - y) < AGENT_R] = c
+    return np.clip(img[::-1], 0, 255).astype(np.uint8)                           # y up
+
+
+def stage_show(cfg, device):
+    env = NavEnv()
+    obs, info = env.reset(cfg.seed)
+    demo = Demonstrator(env, np.random.default_rng(cfg.seed + 12345))
+    path, frames, done = [env.body.pos], [obs["rgb"]], False
+    while not done:
+        obs, r, term, trunc, info = env.step(demo.act())
+        path.append(env.body.pos)
+        frames.append(obs["rgb"])
+        done = term or trunc
+    pick = np.linspace(0, len(frames) - 1, min(16, len(frames))).round().astype(int)
+    tiles = [np.pad(frames[i].repeat(3, 0).repeat(3, 1), ((2, 2), (2, 2), (0, 0)), constant_values=255) for i in pick]
+    tiles += [np.full_like(tiles[0], 255)] * (-len(tiles) % 4)
+    strip = np.concatenate([np.concatenate(tiles[k:k + 4], 1) for k in range(0, len(tiles), 4)], 0)
+    os.makedirs(cfg.out, exist_ok=True)
+    map_path, view_path = os.path.join(cfg.out, f"show-{cfg.seed}-map.png"), os.path.join(cfg.out, f"show-{cfg.seed}-views.png")
+    write_png(map_path, draw_map(env.house, path, env.category))
+    write_png(view_path, strip)
+    h = env.house
+    print(f"episode {cfg.seed}: find a {env.category} in a {h.rows}x{h.cols} house ({', '.join(h.types)})")
+    print(f"demonstrator: {'success' if info['success'] else 'failure'} in {info['steps']} steps, SPL {info['spl']:.2f}, "
+          f"oracle horizon {info['oracle_horizon']} ({horizon_bin(info['oracle_horizon'])})")
+    print(f"top-down map:  {map_path}\nagent's views: {view_path} ({len(pick)} of {len(frames)} frames, left to right, top to bottom)")
+    return finish("show", dict(seed=cfg.seed, category=env.category, success=info["success"], steps=info["steps"],
+                               spl=info["spl"], oracle_horizon=info["oracle_horizon"], map=map_path, views=view_path))
+
+
+def stage_bench(cfg, device):
+    # 1. environment steps per second, rendering included, on one core (random moves, no STOP)
+    env, rng = NavEnv(), np.random.default_rng(cfg.seed)
+    env.reset(TRAIN_SEEDS)
+    n, t0 = 0, time.time()
+    while time.time() - t0 < 5:
+        _, _, term, trunc, _ = env.step(int(rng.choice([FORWARD, FORWARD, LEFT, RIGHT])))
+        n += 1
+        if term or trunc:
+            env.reset(TRAIN_SEEDS + n)
+    sps = n / (time.time() - t0)
+    print(f"environment: {sps:.0f} steps/s (render + physics + geodesic, one core, {IMG_H}x{IMG_W})")
+    # 2. per-step policy latency with and without the KV cache, batch 1, real frames
+    ck = os.path.join(cfg.out, "sft.pt")
+    policy = load_checkpoint(ck, device, "")[0] if os.path.exists(ck) else Policy(cfg.d_model, cfg.layers, cfg.heads).to(device)
+    policy.eval()
+    env.reset(TRAIN_SEEDS + 1)
+    frames = []
+    for _ in range(401):
+        frames.append(env.rgb)
+        if env.steps < 499:
+            env.step(int(rng.choice([FORWARD, FORWARD, LEFT, RIGHT])))
+    frames = np.stack(frames)
+    turns = (50, 100, 200, 400)
+
+    def cached_ms(delta):
+        cache, pruner = policy.new_cache(1, 401), Pruner(1, delta, 401, device)
+        live, ms = torch.ones(1, dtype=torch.bool, device=device), []
+        for t in range(401):
+            fr = torch.from_numpy(frames[t:t + 1]).to(device)
+            s = time.perf_counter()
+            keep = pruner(prune_features(fr), live)
+            policy.step(cache, fr, torch.tensor([FORWARD if t else START], device=device), torch.tensor([t], device=device),
+                        keep, torch.zeros(1, dtype=torch.long, device=device), live)
+            ms.append(1e3 * (time.perf_counter() - s))
+        return {str(k): float(np.median(ms[k - 5:k + 1])) for k in turns}
+
+    kv = cached_ms(cfg.delta)
+    nocache = {}
+    with torch.no_grad():
+        for k in turns:  # re-encode the whole history each step: what the cache saves
+            ep = dict(frames=frames[:k + 1], actions=np.ones(k + 1, int), keep=prune_masks(frames[:k + 1], cfg.delta), cat=0)
+            s = time.perf_counter()
+            for _ in range(3):
+                policy([ep])
+            nocache[str(k)] = 1e3 * (time.perf_counter() - s) / 3
+    print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in turns))
+    print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
+    print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
+    # 3. pruning: tokens kept, latency at 400 turns, success of the SFT checkpoint (if any)
+    pruning, n_eval = [], min(cfg.eval_episodes, 100)
+    for delta in sorted({1.0, 0.98, cfg.delta, 0.9}, reverse=True):
+        c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
+        kept = float(np.mean(np.concatenate([prune_masks(frames, delta)[1:].ravel()])))
+        sr = evaluate(policy, c, f"delta {delta}")["sr"] if os.path.exists(ck) else None
+        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=cached_ms(delta)["400"], sr=sr))
+    print(f"pruning (SR on {n_eval} held-out episodes{'' if os.path.exists(ck) else ': no SFT checkpoint, SR not measured'}):")
+    for p in pruning:
+        print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  {p['step_ms']:6.2f} ms/step at 400 turns  "
+              f"SR {p['sr'] if p['sr'] is None else round(p['sr'], 1)}")
+    return finish("bench", dict(env_steps_per_s=round(sps), kv_step_ms=kv, nocache_step_ms=nocache, pruning=pruning,
+                                device=str(device), threads=torch.get_num_threads()))
+
+
+# ============================================================================ CLI
+def main(argv=None):
+    cfg = parse_args(argv)
+    device = pick_device(cfg.device)
+    return {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}[cfg.stage](cfg, device)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,747 @@
+"""Tests for longnav.py: each states a claim of the paper or of the design and checks it against an
+independent expectation (hand-built layouts, pymunk's own queries, reference estimators written
+here from their definitions in shared/REFERENCE.md), never against the function under test."""
+import json
+import math
+import os
+
+import numpy as np
+import pymunk
+import pytest
+import torch
+
+import longnav as L
+
+
+# ---------------------------------------------------------------------------- hand-built houses
+def box_walls(x0, y0, x1, y1, room, doors=()):
+    """Inset walls of one rectangular room; doors: (side, centre along the side) gaps of DOOR_M."""
+    w, out = L.WALL_R, []
+    sides = {"S": ((x0 + w, y0 + w), (x1 - w, y0 + w)), "N": ((x0 + w, y1 - w), (x1 - w, y1 - w)),
+             "W": ((x0 + w, y0 + w), (x0 + w, y1 - w)), "E": ((x1 - w, y0 + w), (x1 - w, y1 - w))}
+    for s, (a, b) in sides.items():
+        gaps = [c for d, c in doors if d == s]
+        if not gaps:
+            out.append((*a, *b, room))
+            continue
+        c, h = gaps[0], L.DOOR_M / 2
+        if s in "SN":
+            out += [(a[0], a[1], c - h, a[1], room), (c + h, a[1], b[0], b[1], room)]
+        else:
+            out += [(a[0], a[1], a[0], c - h, room), (a[0], c + h, b[0], b[1], room)]
+    return out
+
+
+def two_rooms(objects=()):
+    """Rooms [0,4]x[0,4] and [4,8]x[0,4], a 1 m door centred at (4, 2)."""
+    walls = box_walls(0, 0, 4, 4, 0, [("E", 2.0)]) + box_walls(4, 0, 8, 4, 1, [("W", 2.0)])
+    return L.House(1, 2, ("living_room", "kitchen"), ((0, 1),), tuple(walls), tuple(objects))
+
+
+def hall(objects=()):
+    """One open 12 m x 4 m hall (three grid cells, only the outer walls)."""
+    return L.House(1, 3, ("living_room",) * 3, (), tuple(box_walls(0, 0, 12, 4, 0)), tuple(objects))
+
+
+def body_in(house, x, y, heading=0):
+    b = L.Body(house)
+    b.place(x, y, heading)
+    return b
+
+
+# ---------------------------------------------------------------------------- world: physics
+def test_same_seed_same_house_frames_rewards_and_demo():
+    runs = []
+    for _ in range(2):
+        L.episode.cache_clear()                      # rebuild everything from the seed
+        env = L.NavEnv()
+        obs, info = env.reset(1_000_123)
+        rng, frames, rewards = np.random.default_rng(0), [obs["rgb"]], []
+        for _ in range(40):
+            obs, r, te, tr, _ = env.step(int(rng.integers(1, 4)))
+            frames.append(obs["rgb"])
+            rewards.append(r)
+        runs.append((env.house, np.stack(frames), rewards, L.demonstrate(1_000_123)))
+    (h1, f1, r1, d1), (h2, f2, r2, d2) = runs
+    assert h1 == h2
+    assert np.array_equal(f1, f2) and r1 == r2
+    assert np.array_equal(d1["actions"], d2["actions"]) and np.array_equal(d1["frames"], d2["frames"])
+    L.episode.cache_clear()
+    assert L.make_house(np.random.default_rng(5)) != L.make_house(np.random.default_rng(6))
+
+
+def test_agent_never_inside_a_wall_or_object():
+    rng, worst, n = np.random.default_rng(1), np.inf, 0
+    for seed in range(1_000_200, 1_000_212):
+        env = L.NavEnv(max_steps=10_000)
+        env.reset(seed)
+        for _ in range(300):
+            env.step(int(rng.choice([L.FORWARD, L.FORWARD, L.FORWARD, L.LEFT, L.RIGHT])))
+            worst = min(worst, L.clearance(env.house, [env.body.pos])[0])
+            n += 1
+    assert n == 3600
+    assert worst >= L.AGENT_R - 2e-3, f"agent {L.AGENT_R - worst:.4f} m inside a solid"
+
+
+def test_forward_moves_a_quarter_metre_in_free_space():
+    b = body_in(hall(), 3.0, 2.0, heading=0)
+    for k in range(1, 9):
+        b.act(L.FORWARD)
+        assert b.pos == pytest.approx((3.0 + 0.25 * k, 2.0), abs=1e-9)
+    b = body_in(hall(), 3.0, 2.0, heading=4)      # 120 degrees
+    b.act(L.FORWARD)
+    assert b.pos == pytest.approx((3.0 + 0.25 * math.cos(math.radians(120)), 2.0 + 0.25 * math.sin(math.radians(120))), abs=1e-9)
+
+
+def test_forward_does_not_pass_a_wall_hit_head_on():
+    b = body_in(hall(), 10.5, 2.0, heading=0)       # east wall surface at x = 12 - 2 * WALL_R
+    surface = 12 - 2 * L.WALL_R
+    xs = []
+    for _ in range(20):
+        b.act(L.FORWARD)
+        xs.append(b.pos[0])
+    assert max(xs) + L.AGENT_R <= surface + 2e-3
+    assert xs[-1] == pytest.approx(surface - L.AGENT_R, abs=2e-3)   # pressed against it, stopped
+    assert b.pos[1] == pytest.approx(2.0, abs=1e-6)
+
+
+def test_forward_slides_along_a_wall_hit_obliquely():
+    b = body_in(hall(), 11.0, 1.0, heading=2)       # 60 degrees into the east wall
+    for _ in range(6):
+        b.act(L.FORWARD)
+    x, y = b.pos
+    surface = 12 - 2 * L.WALL_R
+    assert x == pytest.approx(surface - L.AGENT_R, abs=2e-3)
+    y0 = y
+    b.act(L.FORWARD)                                 # in contact: only the tangential part remains
+    assert b.pos[1] - y0 == pytest.approx(0.25 * math.sin(math.radians(60)), abs=5e-3)
+    assert b.pos[0] == pytest.approx(x, abs=2e-3)
+
+
+def test_turns_are_exactly_thirty_degrees():
+    house = hall([L.Obj("sofa", 6.0, 3.5, 0.7, 0.3)])
+    b = body_in(house, 5.0, 2.0, heading=0)
+    first, _ = L.render(b, house)
+    b.act(L.LEFT)
+    assert b.heading * L.TURN_DEG == 30
+    b.act(L.RIGHT), b.act(L.RIGHT)
+    assert b.heading * L.TURN_DEG % 360 == 330
+    for _ in range(13):
+        b.act(L.LEFT)
+    again, _ = L.render(b, house)                    # a full turn: the very same picture
+    assert b.heading == 0 and np.array_equal(first, again)
+    assert b.pos == (5.0, 2.0)
+
+
+def test_occupancy_grid_matches_pymunk():
+    house = L.episode(1_000_007)[0]
+    grid = L.Grid(house)
+    space = L.Body(house).space
+    pts = grid.centers.reshape(-1, 2)
+    solid = pymunk.ShapeFilter(mask=L.WALLS | L.OBJS)
+    hit = np.array([space.point_query_nearest(tuple(p), L.AGENT_R, solid) is not None for p in pts.tolist()])
+    assert np.mean(hit) > 0.1
+    free = grid.free.ravel()
+    # pymunk: something within AGENT_R of the centre <=> the disc does not fit (ties at the boundary aside)
+    assert np.mean(free == ~hit) > 0.999
+
+
+# ---------------------------------------------------------------------------- world: geodesics, reward, SPL
+def test_geodesic_field_on_a_hand_built_layout():
+    grid = L.Grid(two_rooms())
+    c = L.CELL / 2                                             # cell centres sit at odd multiples of it
+    field = grid.field_to([(2 + c, 2 + c)])
+    d = lambda x, y: grid.lookup(field, [(x, y)])[0]
+    assert d(2 + c, 2 + c) == pytest.approx(0.0, abs=1e-9)
+    assert d(3.5 + c, 2 + c) == pytest.approx(1.5, abs=1e-9)     # straight, axis-aligned: exact
+    assert d(6 + c, 2 + c) == pytest.approx(4.0, abs=1e-9)       # straight through the door
+    assert d(3 + c, 3 + c) == pytest.approx(math.sqrt(2), abs=1e-9)   # diagonal: exact too
+    # Around the door jamb: the taut path touches the inflated jamb end (4, 1.5 + r + WALL_R).
+    # An 8-connected grid is at most 1 / cos(22.5 deg) longer than the true geodesic.
+    jamb = 1.5 + L.AGENT_R + L.WALL_R
+    taut = math.dist((2 + c, 2 + c), (4, jamb)) + math.dist((4, jamb), (5.5 + c, 0.5 + c))
+    assert taut - 0.05 <= d(5.5 + c, 0.5 + c) <= taut / math.cos(math.radians(22.5)) + 0.05
+    # Behind the wall: 1.2 m away in a straight line, but the way round goes through the door.
+    top = 2.5 - L.AGENT_R - L.WALL_R
+    a, b = (3.25 + c, 3.5 + c), (4.5 + c, 3.5 + c)
+    around = math.dist(a, (4, top)) + math.dist((4, top), b)
+    assert math.dist(a, b) < 1.5 < around
+    # a steep approach to a 1 m doorway is where 0.25 m cells are coarsest (see Grid's docstring)
+    assert around - 0.05 <= grid.lookup(grid.field_to([a]), [b])[0] <= 1.25 * around
+    # No door: the other room is unreachable.
+    sealed = L.House(1, 2, ("living_room", "kitchen"), (), tuple(box_walls(0, 0, 4, 4, 0) + box_walls(4, 0, 8, 4, 1)), ())
+    g2 = L.Grid(sealed)
+    assert np.isinf(g2.lookup(g2.field_to([(2.0, 2.0)]), [(6.0, 2.0)])[0])
+
+
+def test_goal_distance_is_to_the_object_surface():
+    house = two_rooms([L.Obj("toilet", 7.0, 2.0, 0.3, 0.3)])
+    grid = L.Grid(house)
+    goal = L.goal_fields(grid, house, ["toilet"])[0]
+    c = L.CELL / 2                                        # at cell centres, straight through the door
+    assert grid.lookup(goal, [(5 + c, 2 + c)])[0] == pytest.approx(7.0 - 0.3 - (5 + c), abs=1e-9)
+    assert grid.lookup(goal, [(1 + c, 2 + c)])[0] == pytest.approx(7.0 - 0.3 - (1 + c), abs=1e-9)
+
+
+def _walk_to_goal(seed):
+    env = L.NavEnv()
+    env.reset(seed)
+    d, pos, rewards, done = [env.d], [env.body.pos], [], False
+    while not done:
+        a = L.greedy_action(env.body, env.grid, env.goal, 0.5)
+        _, r, te, tr, info = env.step(a)
+        d.append(float(env.grid.lookup(env.goal, [env.body.pos])[0]))
+        pos.append(env.body.pos)
+        rewards.append(r)
+        done = te or tr
+    return env, np.array(d), np.array(pos), np.array(rewards), info
+
+
+def test_reward_and_spl_match_the_formulas():
+    env, d, pos, rewards, info = _walk_to_goal(1_000_031)
+    assert info["success"] and d[-1] <= L.SUCCESS_M
+    p = np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()          # path actually walked
+    l = d[0] - L.SUCCESS_M                                           # shortest path into the region
+    spl = l / max(p, l)
+    assert info["spl"] == pytest.approx(spl, rel=1e-9) and 0 < spl <= 1
+    expect = -(d[1:] - d[:-1]) - 0.01
+    expect[-1] += 2.5 * spl
+    np.testing.assert_allclose(rewards, expect, atol=1e-9)
+    # telescoping: the return is the progress made, minus the slack, plus the bonus
+    assert rewards.sum() == pytest.approx(d[0] - d[-1] - 0.01 * len(rewards) + 2.5 * spl)
+
+
+def test_stop_outside_the_success_region_fails():
+    env = L.NavEnv()
+    obs, info = env.reset(1_000_032)
+    assert info["distance"] > L.SUCCESS_M
+    _, r, te, tr, info = env.step(L.STOP)
+    assert te and not tr and not info["success"] and info["spl"] == 0
+    assert r == pytest.approx(-0.01)
+
+
+def test_truncation_at_the_step_budget():
+    env = L.NavEnv(max_steps=5)
+    env.reset(1_000_033)
+    for k in range(5):
+        _, r, te, tr, info = env.step(L.LEFT)
+    assert tr and not te and not info["success"] and r == pytest.approx(-0.01)
+
+
+def test_bad_actions_and_steps_after_the_end_raise_clear_errors():
+    env = L.NavEnv()
+    env.reset(1_000_034)
+    for bad in (4, -1, "MOVE_FORWARD", 1.0, None):
+        with pytest.raises(ValueError, match="action must be"):
+            env.step(bad)
+    env.step(L.STOP)
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        env.step(L.FORWARD)
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        L.NavEnv().step(L.FORWARD)
+
+
+# ---------------------------------------------------------------------------- camera
+def _direction(rgb):
+    v = np.asarray(rgb, float)
+    return v / np.linalg.norm(v)
+
+
+def test_camera_shows_the_object_in_front_and_the_wall_above_it():
+    house = hall([L.Obj("sofa", 11.6, 2.0, 0.3, 0.7)])             # against the east wall
+    img, seen = L.render(body_in(house, 9.5, 2.0, heading=0), house)
+    centre = img[:, L.IMG_W // 2 - 2:L.IMG_W // 2 + 2].astype(float)
+    f, z_obj, z_wall = L.FOCAL, 11.3 - 9.5, 11.9 - 9.5
+    obj_top = L.IMG_H / 2 - f * (0.9 - L.CAM_H) / z_obj            # pinhole: sofa 0.9 m high
+    wall_top = L.IMG_H / 2 - f * (L.WALL_H - L.CAM_H) / z_wall
+    rows = np.arange(L.IMG_H) + 0.5
+    below, above = rows >= obj_top + 0.5, (rows < obj_top - 0.5) & (rows >= wall_top + 0.5)
+    assert below.sum() > 10 and above.sum() > 3
+    sofa, wall = _direction(L.OBJECTS["sofa"][0]), _direction(L.ROOM_TYPES["living_room"][0])
+    for px in centre[below].reshape(-1, 3):
+        assert _direction(px) @ sofa > 0.999
+    for px in centre[above].reshape(-1, 3):
+        assert _direction(px) @ wall > 0.999
+    assert {c for c, *_ in seen} == {"sofa"}
+    # a face square to the view has one depth across the columns that see it: no fish-eye
+    cols = [c for c in range(L.IMG_W) if _direction(img[L.IMG_H - 1, c]) @ sofa > 0.999]
+    assert len(cols) > 8 and len({tuple(img[L.IMG_H - 1, c]) for c in cols}) == 1
+
+
+def test_camera_wall_colour_and_slice_height_shrink_with_distance():
+    house = hall()
+    heights, brightness = [], []
+    for z in (4.0, 6.0, 8.0):
+        img, seen = L.render(body_in(house, 11.9 - z, 2.0, heading=0), house)
+        col = img[:, L.IMG_W // 2].astype(float)
+        wall = np.array([_direction(px) @ _direction(L.ROOM_TYPES["living_room"][0]) > 0.999 for px in col])
+        heights.append(wall.sum())
+        brightness.append(col[wall].mean())
+        assert abs(wall.sum() - L.FOCAL * L.WALL_H / z) <= 1.5, (z, wall.sum())  # pinhole slice height
+        assert not seen
+    assert heights[0] > heights[1] > heights[2] and brightness[0] > brightness[1] > brightness[2]
+
+
+# ---------------------------------------------------------------------------- demonstrator, horizons
+def test_demonstrator_succeeds_within_the_budget():
+    demos = [L.demonstrate(s) for s in range(1_000_300, 1_000_340)]
+    assert np.mean([d["success"] for d in demos]) >= 0.95
+    assert all(len(d["frames"]) == len(d["actions"]) <= L.EVAL_STEPS for d in demos)
+
+
+def test_demonstrator_never_peeks_at_where_the_target_is():
+    """Its actions are a function of the floor plan and its own camera only: scrambling the hidden
+    truth (the goal field, where the target objects are listed) changes none of them; and in every
+    success the target was in view before the STOP."""
+    for seed in range(1_000_400, 1_000_408):
+        ref = L.demonstrate(seed)
+        env = L.NavEnv()
+        env.reset(seed)
+        rng = np.random.default_rng(seed)
+        env.goal = rng.uniform(0, 30, env.goal.shape)
+        env.house = L.House(env.house.rows, env.house.cols, env.house.types, env.house.doors, env.house.walls,
+                            tuple(L.Obj(o.cat, o.x + 100, o.y - 100, o.hx, o.hy) if o.cat == env.category else o
+                                  for o in env.house.objects))
+        demo, actions, first_seen = L.Demonstrator(env, np.random.default_rng(seed + 12345)), [], None
+        for t in range(len(ref["actions"])):
+            if first_seen is None and any(c == env.category for c, *_ in env.seen):
+                first_seen = t
+            actions.append(demo.act())
+            env.step(actions[-1])
+        assert actions == ref["actions"].tolist()
+        if ref["success"]:
+            assert first_seen is not None
+
+
+def test_default_evaluation_set_covers_the_three_horizon_bins():
+    bins = [L.horizon_bin(L.episode(s)[5]) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 200)]
+    share = {b: bins.count(b) / len(bins) for b in ("<50", "50-200", ">200")}
+    assert share[">200"] >= 0.15 and share["<50"] >= 0.1 and share["50-200"] >= 0.3, share
+    train = {L.episode(s)[0] for s in range(L.TRAIN_SEEDS, L.TRAIN_SEEDS + 20)}
+    assert not train & {L.episode(s)[0] for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 20)}
+
+
+def test_oracle_horizon_is_twice_a_shortest_path_follower():
+    house, grid, cat, goal, start, oracle = L.episode(1_000_035)
+    b = body_in(house, *start)
+    steps = 0
+    while True:
+        steps += 1
+        a = L.greedy_action(b, grid, goal, L.SUCCESS_M - 0.25)
+        if a == L.STOP:
+            break
+        b.act(a)
+    assert oracle == 2 * steps
+    assert grid.lookup(goal, [b.pos])[0] <= L.SUCCESS_M
+
+
+# ---------------------------------------------------------------------------- model: cache, pruning
+def _walker(seed=0, stop=-3.0):
+    """An untrained policy that seldom stops, so rollouts are long and ragged."""
+    torch.manual_seed(seed)
+    pol = L.Policy()
+    with torch.no_grad():
+        pol.head.bias[L.STOP] = stop
+    return pol
+
+
+def _onepass_logp(pol, eps):
+    with torch.no_grad():
+        logits, is_act = pol(eps)
+    acts = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
+    return torch.log_softmax(logits[is_act], -1).gather(1, acts[:, None])[:, 0]
+
+
+@pytest.mark.parametrize("delta", [0.995, 1.0])
+def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
+    pol = _walker()
+    eps = [L.rollout(pol, [1_000_500 + i], n, delta, torch.Generator().manual_seed(i), record=True)[0]
+           for i, n in enumerate([9, 31, 40])]
+    batch = L.rollout(pol, [1_000_500 + i for i in range(6)], 40, delta, torch.Generator().manual_seed(9), rows=3, record=True)
+    for group in (eps, batch):
+        assert len({len(e["actions"]) for e in group}) > 2                    # ragged
+        rec = torch.as_tensor(np.concatenate([e["logp"] for e in group])).float()
+        assert (_onepass_logp(pol, group) - rec).abs().max() < 1e-5
+    kept = np.concatenate([e["keep"][1:].ravel() for e in eps])
+    assert (kept.all() if delta == 1.0 else kept.mean() < 0.9)
+
+
+def _reference_masks(frames, delta):
+    """Eq. (8) written out: keep a token iff its max cosine to every kept token before is < delta."""
+    feats = L.prune_features(torch.as_tensor(frames)).numpy()
+    hist, masks = np.zeros((0, feats.shape[-1])), []
+    for t, f in enumerate(feats):
+        keep = np.ones(len(f), bool) if (t == 0 or delta >= 1) else (f @ hist.T).max(1) < delta
+        hist = np.concatenate([hist, f[keep]])
+        masks.append(keep)
+    return np.array(masks)
+
+
+def test_pruning_rule_first_frame_and_delta_one():
+    frames = L.demonstrate(1_000_600)["frames"]
+    for delta in (0.9, 0.995):
+        m = L.prune_masks(frames, delta)
+        assert m[0].all() and not m.all()
+        assert np.array_equal(m, _reference_masks(frames, delta))
+    assert L.prune_masks(frames, 1.0).all()
+    assert L.prune_masks(np.repeat(frames[:1], 5, 0), 1.0).all()            # even identical frames
+
+
+def test_a_future_frame_never_changes_an_earlier_mask():
+    frames = L.demonstrate(1_000_601)["frames"]
+    full = L.prune_masks(frames, 0.995)
+    k = len(frames) // 2
+    assert np.array_equal(L.prune_masks(frames[:k], 0.995), full[:k])
+    changed = frames.copy()
+    changed[k:] = 255 - changed[k:]
+    assert np.array_equal(L.prune_masks(changed, 0.995)[:k], full[:k])
+
+
+def test_pruned_tokens_have_no_influence_on_any_output():
+    pol = _walker(1, stop=-8.0)
+    ep = L.rollout(pol, [1_000_602], 40, 0.995, torch.Generator().manual_seed(0), record=True)[0]
+    assert not ep["keep"].all()
+    scribbled = dict(ep, frames=ep["frames"].copy())
+    strips = scribbled["frames"].reshape(len(ep["frames"]), L.IMG_H, L.N_PATCH, L.PATCH_W, 3)
+    rng = np.random.default_rng(0)
+    for t, p in zip(*np.nonzero(~ep["keep"])):
+        strips[t, :, p] = rng.integers(0, 256, strips[t, :, p].shape)
+    np.testing.assert_allclose(_onepass_logp(pol, [scribbled]), _onepass_logp(pol, [ep]), atol=1e-6)
+    t, p = map(int, np.argwhere(ep["keep"][1:])[0])
+    strips[t + 1, :, p] = 255 - strips[t + 1, :, p]                             # a kept token does count
+    assert (_onepass_logp(pol, [scribbled]) - _onepass_logp(pol, [ep])).abs().max() > 1e-4
+
+
+# ---------------------------------------------------------------------------- imitation
+def test_il_loss_counts_only_action_positions():
+    pol = _walker(2)
+    eps = L.rollout(pol, [1_000_700, 1_000_701], 20, 0.995, torch.Generator().manual_seed(0), record=True)
+    logits, is_act = pol(eps)
+    targets = torch.zeros(is_act.shape, dtype=torch.long)
+    targets[is_act] = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
+    base = L.il_loss(logits, targets, is_act)
+    other = targets.clone()
+    other[~is_act] = torch.randint(0, 4, (int((~is_act).sum()),))
+    assert L.il_loss(logits, other, is_act).item() == base.item()
+    other[is_act] = (other[is_act] + 1) % 4
+    assert L.il_loss(logits, other, is_act).item() != pytest.approx(base.item())
+    ref = -torch.log_softmax(logits[is_act], -1).gather(1, targets[is_act][:, None]).mean()
+    assert base.item() == pytest.approx(ref.item(), rel=1e-6)
+
+
+def test_length_balanced_sampler_flattens_the_length_histogram():
+    rng = np.random.default_rng(0)
+    lengths = np.r_[rng.integers(1, 50, 800), rng.integers(50, 150, 150), rng.integers(150, 400, 50)]
+    bins = lengths // 50
+    share = lambda idx: np.bincount(bins[idx], minlength=bins.max() + 1) / len(idx)
+    uniform = share(L.LengthSampler(lengths, "uniform", np.random.default_rng(1))(20_000))
+    raw = share(L.LengthSampler(lengths, "random", np.random.default_rng(1))(20_000))
+    target = 1 / len(np.unique(bins))
+    assert np.abs(uniform - target).max() < 0.2 * target
+    assert raw[0] > 0.7 and np.abs(raw - target).max() > 3 * target
+
+
+# ---------------------------------------------------------------------------- HAPO
+def ragged(rng, n, lo=1, hi=40, outcome=False):
+    lens = rng.integers(lo, hi, n)
+    if outcome:
+        return [np.r_[np.zeros(k - 1), rng.normal()] for k in lens]
+    return [rng.normal(size=k) for k in lens]
+
+
+def returns(r, gamma):
+    return np.array([sum(gamma ** (k - t) * r[k] for k in range(t, len(r))) for t in range(len(r))])
+
+
+def whiten(xs, unbiased=True):
+    """REINFORCE++ (verl): whiten over every step of the batch, var (N-1), eps 1e-8."""
+    flat = np.concatenate(xs)
+    var = flat.var(ddof=1 if unbiased else 0)
+    return [(x - flat.mean()) / np.sqrt(var + 1e-8) for x in xs]
+
+
+def test_discounted_returns():
+    r = np.array([1.0, -2.0, 0.5, 3.0])
+    np.testing.assert_allclose(L.discounted_returns(r, 0.9), returns(r, 0.9))
+
+
+@pytest.mark.parametrize("n_new", [12, 5])
+def test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus(n_new):
+    rng = np.random.default_rng(n_new)
+    R = ragged(rng, 12)
+    A, G, V = L.hapo_advantages(R, list(range(12)), n_new, "constant", gamma=0.95, loo=False, norm="batch")
+    ref = whiten([returns(r, 0.95) for r in R[-n_new:]])
+    for a, b in zip(A, ref):
+        np.testing.assert_allclose(a, b, atol=1e-10)
+    # outcome rewards, outcome features, leave-one-out: the LOO baseline is affine in the score
+    R = ragged(rng, 12, outcome=True)
+    A, _, _ = L.hapo_advantages(R, list(range(12)), n_new, "constant", gamma=1.0, loo=True, outcome=True, norm="batch")
+    for a, b in zip(A, whiten([returns(r, 1.0) for r in R[-n_new:]])):
+        np.testing.assert_allclose(a, b, atol=1e-10)
+
+
+def test_leave_one_out_with_dense_rewards_is_not_reinforce_plus_plus():
+    rng = np.random.default_rng(3)
+    R = ragged(rng, 10)
+    A, _, _ = L.hapo_advantages(R, list(range(10)), 10, "constant", gamma=0.95, loo=True, norm="batch")
+    ref = whiten([returns(r, 0.95) for r in R])
+    assert max(np.abs(a - b).max() for a, b in zip(A, ref)) > 1e-3
+
+
+def grpo(scores, groups):
+    """verl compute_grpo_outcome_advantage: (s - mean_g) / (std_g + 1e-6), unbiased std; a group of
+    one has mean 0 and std 1."""
+    out = np.zeros(len(scores))
+    for g in set(groups):
+        idx = [i for i, x in enumerate(groups) if x == g]
+        s = np.array([scores[i] for i in idx])
+        mean, std = (0.0, 1.0) if len(s) == 1 else (s.mean(), s.std(ddof=1))
+        out[idx] = (s - mean) / (std + 1e-6)
+    return out
+
+
+def test_trajectory_kernel_outcome_no_loo_group_norm_is_grpo():
+    rng = np.random.default_rng(4)
+    groups = [0, 0, 0, 0, 1, 1, 1, 2, 3, 3]
+    R = ragged(rng, len(groups), outcome=True)
+    R[5] = R[4] * 1.0                                # ties are fine
+    A, _, _ = L.hapo_advantages(R, groups, len(R), "trajectory", gamma=1.0, loo=False, outcome=True, norm="group")
+    ref = grpo([r.sum() for r in R], groups)
+    for a, b, r, g in zip(A, ref, R, groups):
+        lone = groups.count(g) == 1                    # documented difference: 0, not verl's raw score
+        np.testing.assert_allclose(a, np.full(len(r), 0.0 if lone else b), atol=1e-9)
+    same = [np.r_[np.zeros(3), 2.0] for _ in range(3)]  # all-equal group: zero advantage
+    A, _, _ = L.hapo_advantages(same, [7, 7, 7], 3, "trajectory", gamma=1.0, loo=False, outcome=True, norm="group")
+    assert all(np.all(a == 0) for a in A)
+
+
+def test_trajectory_kernel_outcome_loo_no_norm_is_rloo():
+    rng = np.random.default_rng(5)
+    groups = [0, 0, 0, 1, 1, 2]
+    R = ragged(rng, len(groups), outcome=True)
+    s = np.array([r.sum() for r in R])
+    A, _, _ = L.hapo_advantages(R, groups, len(R), "trajectory", gamma=1.0, loo=True, outcome=True, norm="none")
+    for i, a in enumerate(A):
+        others = [s[j] for j in range(len(s)) if groups[j] == groups[i] and j != i]
+        expect = s[i] - np.mean(others) if others else s[i]     # a group of one passes through (verl)
+        np.testing.assert_allclose(a, expect, atol=1e-10)
+        if others:
+            n = len(others) + 1
+            assert expect == pytest.approx(n / (n - 1) * (s[i] - s[[j for j in range(len(s)) if groups[j] == groups[i]]].mean()))
+
+
+def naive_baseline(R, gamma, sigma):
+    """Eq. (5) with the timestep kernel, as a plain loop over (i, t, j, t')."""
+    G = [returns(r, gamma) for r in R]
+    V = []
+    for i, gi in enumerate(G):
+        v = []
+        for t in range(len(gi)):
+            num = den = 0.0
+            for j, gj in enumerate(G):
+                if j == i:
+                    continue
+                for tp in range(len(gj)):
+                    k = math.exp(-(t - tp) ** 2 / (2 * sigma ** 2))
+                    num, den = num + k * gj[tp], den + k
+            v.append(num / den)
+        V.append(np.array(v))
+    return G, V
+
+
+def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
+    rng = np.random.default_rng(6)
+    R = ragged(rng, 7, hi=25)
+    G_ref, V_ref = naive_baseline(R, 0.9, 4.0)
+    A, G, V = L.hapo_advantages(R, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none")
+    for a, g, v, gr, vr in zip(A, G, V, G_ref, V_ref):
+        np.testing.assert_allclose(v, vr, atol=1e-10)
+        np.testing.assert_allclose(a, gr - vr, atol=1e-10)
+    R2 = [r.copy() for r in R]
+    R2[3] = R2[3] * 10 + 5                           # trajectory 3's own returns change ...
+    _, _, V2 = L.hapo_advantages(R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none")
+    np.testing.assert_allclose(V2[3], V[3], atol=1e-10)    # ... its baseline does not
+    assert np.abs(V2[0] - V[0]).max() > 1e-6               # the others' do
+
+
+def test_timestep_kernel_limits():
+    rng = np.random.default_rng(7)
+    R = ragged(rng, 8, lo=5, hi=30)
+    wide = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e7, gamma=0.95, norm="none")[2]
+    const = L.hapo_advantages(R, list(range(8)), 8, "constant", gamma=0.95, norm="none")[2]
+    for a, b in zip(wide, const):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    narrow = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e-2, gamma=0.95, norm="none")[2]
+    G = [returns(r, 0.95) for r in R]
+    for i, v in enumerate(narrow):
+        for t in range(len(v)):
+            others = [g[t] for j, g in enumerate(G) if j != i and len(g) > t]
+            if others:
+                assert v[t] == pytest.approx(np.mean(others), abs=1e-9)
+
+
+def test_degenerate_buffers_give_finite_documented_values():
+    one = [np.array([1.0, 2.0, -1.0])]
+    A, G, V = L.hapo_advantages(one, [0], 1, "timestep", norm="none")
+    np.testing.assert_allclose(V[0], 0.0)                      # nobody to leave out to: no baseline
+    np.testing.assert_allclose(A[0], returns(one[0], 0.95))
+    A, _, _ = L.hapo_advantages(one, [0], 1, "timestep", norm="batch")
+    assert np.all(np.isfinite(A[0]))
+    same = [np.r_[np.zeros(k - 1), 1.0] for k in (2, 4, 7, 4, 9)]   # gamma = 1: every G_t is 1
+    A, _, _ = L.hapo_advantages(same, list(range(5)), 5, "timestep", gamma=1.0, norm="batch")
+    assert all(np.allclose(a, 0, atol=1e-6) for a in A)          # equal returns: zero advantage
+    short = [np.array([x]) for x in (1.0, -1.0, 3.0)]
+    A, _, V = L.hapo_advantages(short, [0, 1, 2], 3, "timestep", norm="batch")
+    np.testing.assert_allclose([v[0] for v in V], [1.0, 2.0, 0.0])
+    assert all(np.all(np.isfinite(a)) for a in A)
+    lone = [np.ones(3), np.ones(300)]                             # steps only one trajectory reached
+    A, _, V = L.hapo_advantages(lone, [0, 1], 2, "timestep", sigma=1.0, norm="batch")
+    assert np.all(np.isfinite(V[1])) and np.all(np.isfinite(A[1])) and V[1][-1] == 0.0
+
+
+# ---------------------------------------------------------------------------- PPO
+def _ppo_inputs(seed, n=64, trajs=4):
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(n, 4, generator=g, requires_grad=True)
+    actions = torch.randint(0, 4, (n,), generator=g)
+    adv = torch.randn(n, generator=g)
+    lens = np.array_split(np.arange(n), trajs)
+    weight = torch.cat([torch.full((len(x),), 1 / (trajs * len(x))) for x in lens])
+    return logits, actions, adv, weight
+
+
+def test_at_theta_old_the_gradient_is_the_plain_policy_gradient():
+    logits, actions, adv, weight = _ppo_inputs(0)
+    logp_all = torch.log_softmax(logits, -1)
+    old = logp_all.gather(1, actions[:, None])[:, 0].detach()
+    loss, _ = L.ppo_loss(logits, actions, old, adv, logp_all.detach(), weight, cov_ratio=0)
+    (g,) = torch.autograd.grad(loss, logits)
+    pg = -(weight * adv * torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]).sum()   # Eq. (13)
+    (g_ref,) = torch.autograd.grad(pg, logits)
+    torch.testing.assert_close(g, g_ref, atol=1e-7, rtol=1e-5)
+
+
+def _single(ratio, a, cov_ratio=0):
+    logit = torch.zeros(1, 4, requires_grad=True)
+    logp = torch.log_softmax(logit, -1)[0, 1].detach()
+    old = logp - math.log(ratio)
+    loss, s = L.ppo_loss(logit, torch.tensor([1]), old[None], torch.tensor([a]), torch.log_softmax(logit, -1).detach(),
+                         torch.ones(1), cov_ratio=cov_ratio)
+    (g,) = torch.autograd.grad(loss, logit)
+    return loss.item(), g.abs().sum().item(), s
+
+
+def test_clip_bounds_are_asymmetric():
+    assert _single(1.25, 1.0)[1] > 0 and _single(1.30, 1.0)[1] == 0          # upper bound 1 + 0.28
+    assert _single(1.30, 1.0)[0] == pytest.approx(-1.28, abs=1e-6)
+    assert _single(0.85, -1.0)[1] > 0 and _single(0.75, -1.0)[1] == 0          # lower bound 1 - 0.2
+    assert _single(0.75, -1.0)[0] == pytest.approx(0.8, abs=1e-6)
+
+
+def test_dual_clip_caps_the_loss_of_negative_advantages():
+    loss, grad, _ = _single(10.0, -0.5)
+    assert loss == pytest.approx(3 * 0.5, abs=1e-6) and grad == 0              # not 10 * 0.5
+    assert _single(2.0, -0.5)[0] == pytest.approx(2.0 * 0.5, abs=1e-6)        # below the cap: unclipped
+    assert _single(10.0, 0.5)[0] == pytest.approx(-1.28 * 0.5, abs=1e-6)      # positive A: ordinary clip
+
+
+def test_kl_is_the_full_kl_over_the_four_actions():
+    logits, actions, adv, weight = _ppo_inputs(1)
+    ref = torch.log_softmax(torch.randn(64, 4, generator=torch.Generator().manual_seed(5)), -1)
+    p, q = torch.softmax(logits, -1).detach().numpy(), ref.exp().numpy()
+    kl = (p * np.log(p / q)).sum(1)
+    old = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
+    loss, s = L.ppo_loss(logits, actions, old, adv, ref, weight, cov_ratio=0)
+    assert s["kl"] == pytest.approx(kl.mean(), rel=1e-5)
+    no_kl, _ = L.ppo_loss(logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, cov_ratio=0)
+    assert (loss - no_kl).item() == pytest.approx(L.KL_BETA * (weight.numpy() * kl).sum(), rel=1e-4)
+
+
+def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
+    n = 10_000
+    g = torch.Generator().manual_seed(2)
+    logits = torch.randn(n, 4, generator=g, requires_grad=True)
+    actions = torch.randint(0, 4, (n,), generator=g)
+    logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
+    adv = torch.randn(n, generator=g) * 3
+    old = logp - torch.where(torch.rand(n, generator=g) < 0.3, 0.5, 0.0)    # 30 % of steps are clipped
+    weight = torch.full((n,), 1 / n)
+    loss, s = L.ppo_loss(logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, torch.Generator().manual_seed(0))
+    per_step = torch.autograd.grad(loss, logits)[0].abs().sum(1)
+    cov = (adv - adv.mean()) * (logp - logp.mean())
+    ratio = torch.exp(logp - old)
+    clipped = -adv * torch.clamp(ratio, 0.8, 1.28) > -adv * ratio
+    zero = per_step == 0
+    k = max(1, int(2e-4 * n))
+    assert s["cov_frac"] * n == pytest.approx(k)
+    dead = zero & ~clipped                        # zero gradient but not explained by the PPO clip
+    assert int(dead.sum()) == k
+    assert torch.all((cov[dead] > 1) & (cov[dead] < 5))
+
+
+# ---------------------------------------------------------------------------- stages and CLI
+TINY = ["--demos", "6", "--sft-steps", "25", "--batch", "3", "--eval-episodes", "4", "--seed", "3"]
+
+
+@pytest.fixture(scope="module")
+def sft_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run"))
+    return out, L.main(["--stage", "sft", "--out", out] + TINY)
+
+
+def test_tiny_sft_run_lowers_the_loss_and_writes_a_loadable_checkpoint(sft_run):
+    out, summary = sft_run
+    assert summary["loss_last"] < summary["loss_first"]
+    policy, ck = L.load_checkpoint(os.path.join(out, "sft.pt"), "cpu", "")
+    assert ck["stage"] == "sft" and ck["step"] == 25 and "optimizer" in ck
+    with open(os.path.join(out, "sft.jsonl")) as f:
+        last = json.loads(f.readlines()[-1])
+    assert last == json.loads(json.dumps(summary))
+    for m in (summary["untrained"], summary["trained"]):
+        assert m["episodes"] == 4 and sum(b["episodes"] for b in m["bins"].values()) == 4
+    again = L.main(["--stage", "sft", "--out", out] + TINY)                  # demos come from the cache now
+    assert {k: v for k, v in again.items() if k != "seconds"} == {k: v for k, v in summary.items() if k != "seconds"}
+
+
+def test_tiny_rl_run(sft_run):
+    out, _ = sft_run
+    summary = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "4", "--ppo-epochs", "1"])
+    assert summary["episodes"] == 16 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
+    assert os.path.exists(os.path.join(out, "rl-timestep-s30.pt"))
+    with open(os.path.join(out, "rl-timestep-s30.jsonl")) as f:
+        lines = [json.loads(x) for x in f]
+    assert lines[0]["update"] == 1 and {"sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve"} <= set(lines[0])
+    assert lines[-1]["stage"] == "rl"
+
+
+def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
+    with pytest.raises(SystemExit, match="no checkpoint at .*python longnav.py --stage sft"):
+        L.main(["--stage", "rl", "--out", str(tmp_path)])
+    (tmp_path / "sft.pt").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(SystemExit, match="not a readable longnav checkpoint"):
+        L.main(["--stage", "rl", "--out", str(tmp_path)])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--stage", "fly"], "invalid choice"), (["--delta", "1.5"], "out of range"), (["--no-such-flag"], "unrecognized"),
+    (["--sigma", "0"], "out of range"), (["--kernel", "gaussian"], "invalid choice"), (["--heads", "5"], "divisible"),
+])
+def test_bad_options_give_a_clear_error(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        L.parse_args(argv)
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_png_writer_round_trips():
+    import zlib
+    img = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
+    path = os.path.join(os.path.dirname(__file__), ".test.png")
+    try:
+        L.write_png(path, img)
+        data = open(path, "rb").read()
+    finally:
+        os.remove(path)
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    raw = zlib.decompress(data[data.index(b"IDAT") + 4:data.index(b"IEND") - 8])
+    rows = np.frombuffer(raw, np.uint8).reshape(7, 1 + 5 * 3)
+    assert np.all(rows[:, 0] == 0) and np.array_equal(rows[:, 1:].reshape(7, 5, 3), img)
