@@ -53,7 +53,7 @@ class Config:
     eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)", lo=1)
     # imitation warm-up (Section IV-C, appendix "SFT")
     demos: int = _opt(1200, "demonstrations generated on training houses", lo=1)
-    sft_steps: int = _opt(1000, "imitation gradient steps", lo=1)
+    sft_steps: int = _opt(500, "imitation gradient steps", lo=1)
     batch: int = _opt(8, "trajectories per imitation step", lo=1)
     lr: float = _opt(1e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
     sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for stop bias) or random", ("uniform", "random"))
@@ -100,7 +100,7 @@ SLACK, SPL_BONUS = 0.01, 2.5
 ROOM_M, WALL_R, WALL_H, DOOR_M, CELL = 4.0, 0.05, 2.5, 1.0, 0.25
 GRID_SIZES = (3, 4, 5)          # rows and cols each drawn from these
 EXTRA_DOOR = 0.25            # chance of a door on an edge outside the spanning tree (loops)
-FAR_STARTS, FAR_QUANTILE = 0.45, 0.85  # 45 % of episodes: the farthest category, from 85 %+ of its reach
+FAR_STARTS, FAR_QUANTILE = 0.5, 0.85  # half the episodes: the farthest category, from 85 %+ of its reach
 TRAIN_SEEDS, EVAL_SEEDS = 1_000_000, 0   # episode seeds: training from 10^6 up, evaluation from 0 up
 
 CATEGORIES = ("bed", "sofa", "tv_monitor", "plant", "chair", "toilet")  # the paper's six (HM3D)
@@ -352,28 +352,29 @@ class Body:
 
     Setting a dynamic body's velocity once and stepping tunnels through walls (REFERENCE.md), so the
     velocity is set inside ``velocity_func`` on every physics sub-step, after the solver's previous
-    contact impulses, and one move is split into sub-steps of 2.5 cm (under the 0.23 m wall+agent
+    contact impulses, and one move is split into sub-steps of 5 cm (under the 0.23 m wall+agent
     radii). Chipmunk integrates positions before velocities, so a move runs SUBSTEPS + 1 steps with
     the velocity zeroed for the last: the agent then travels exactly STEP_M in free space. A contact
-    found only after a sub-step overlaps by up to 2.5 cm; zero-velocity steps follow until the
-    solver has pushed the agent out (no overlap deeper than 1 mm)."""
-    SUBSTEPS, DT = 10, 0.01
+    found only after a sub-step overlaps by up to 5 cm; zero-velocity steps follow until the
+    solver has pushed the agent out (no overlap deeper than 2 mm)."""
+    SUBSTEPS, DT = 5, 0.02
 
     def __init__(self, house):
         self.space = pymunk.Space()
         self.space.collision_slop, self.space.collision_bias = 1e-3, 1e-30  # mm slop, stiff push-out
-        self.shape_of = {}  # pymunk shape -> ("wall", room) or ("obj", index into house.objects)
+        self.shape_of = {}  # pymunk shape -> what the camera draws: a wall's colour, or an object
         for x0, y0, x1, y1, room in house.walls:
             s = pymunk.Segment(self.space.static_body, (x0, y0), (x1, y1), WALL_R)
             s.filter, s.friction = pymunk.ShapeFilter(categories=WALLS), 0.0
             self.space.add(s)
-            self.shape_of[s] = ("wall", room)
+            rgb = np.array(ROOM_TYPES[house.types[room]][0], float)
+            self.shape_of[s] = (None, rgb * 0.8 if x0 == x1 else rgb)   # walls facing +-x darker
         for i, o in enumerate(house.objects):
             v = [(o.x - o.hx, o.y - o.hy), (o.x + o.hx, o.y - o.hy), (o.x + o.hx, o.y + o.hy), (o.x - o.hx, o.y + o.hy)]
             s = pymunk.Poly(self.space.static_body, v)
             s.filter, s.friction = pymunk.ShapeFilter(categories=OBJS), 0.0
             self.space.add(s)
-            self.shape_of[s] = ("obj", i)
+            self.shape_of[s] = (i, o)
         self.body = pymunk.Body(1.0, float("inf"))  # infinite moment: contacts never spin the agent
         disc = pymunk.Circle(self.body, AGENT_R)
         disc.filter, disc.friction = pymunk.ShapeFilter(categories=AGENT), 0.0
@@ -401,7 +402,7 @@ class Body:
                     self._v = pymunk.Vec2d(0, 0)
                 self.space.step(self.DT)
             for _ in range(20):  # a contact found in the last sub-steps: let the solver push out
-                if self.depth() < 1e-3:
+                if self.depth() < 2 * self.space.collision_slop:  # the solver leaves the slop itself
                     break
                 self.space.step(self.DT)
             self.body.velocity = (0, 0)
@@ -422,7 +423,6 @@ CEILING, FLOOR = np.array([205, 200, 190.0]), np.array([95, 85, 75.0])
 _ROWS, _COS = np.arange(IMG_H)[:, None] + 0.5, np.cos(COL_ANGLES)
 _BACKGROUND = np.where(_ROWS < IMG_H / 2, CEILING, FLOOR)[:, None, :].repeat(IMG_W, 1)
 _BOTH, _WALLS_ONLY = pymunk.ShapeFilter(mask=WALLS | OBJS), pymunk.ShapeFilter(mask=WALLS)
-_WALL_RGB = {t: (np.array(c, float), 0.8 * np.array(c, float)) for t, (c, _) in ROOM_TYPES.items()}  # x-facing walls darker
 
 
 def shade(z):
@@ -444,15 +444,13 @@ def render(body, house):
     seen, q, shape_of = [], body.space.segment_query_first, body.shape_of
     for c, end in enumerate(ends):
         hit = q((x, y), end, 0.0, _BOTH)
-        kind, idx = shape_of[hit.shape]
-        if kind == "obj":
-            o = house.objects[idx]
-            obj_d[c], obj_rgb[c], obj_h[c] = hit.alpha * ray, OBJECTS[o.cat][0], OBJECTS[o.cat][2]
-            seen.append((o.cat, hit.point.x, hit.point.y, idx))
+        idx, what = shape_of[hit.shape]
+        if idx is not None:  # an object: note it, then find the wall behind it
+            obj_d[c], obj_rgb[c], obj_h[c] = hit.alpha * ray, OBJECTS[what.cat][0], OBJECTS[what.cat][2]
+            seen.append((what.cat, hit.point.x, hit.point.y, idx))
             hit = q((x, y), end, 0.0, _WALLS_ONLY)
-            kind, idx = shape_of[hit.shape]
-        wall_d[c] = hit.alpha * ray
-        wall_rgb[c] = _WALL_RGB[house.types[idx]][abs(hit.normal.x) > 0.5]
+            what = shape_of[hit.shape][1]
+        wall_d[c], wall_rgb[c] = hit.alpha * ray, what
     wall_z = np.maximum(np.array(wall_d) * _COS, 1e-3)   # perpendicular depth: no fish-eye
     obj_z, obj_h, wall_rgb, obj_rgb = np.array(obj_d) * _COS, np.array(obj_h), np.array(wall_rgb), np.array(obj_rgb, float)
     img = _BACKGROUND
@@ -1060,8 +1058,9 @@ def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_rat
     pg = pg * (~chosen)                                                               # ClipCov
     kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                            # full KL
     loss = (weight * (pg + KL_BETA * kl)).sum()
-    stats = dict(kl=float(kl.mean()), clip_frac=float(clipped.float().mean()), cov_frac=float(chosen.float().mean()),
-                 entropy=float(-(logp_all.exp() * logp_all).sum(-1).mean()))
+    p = logp_all.detach()
+    stats = dict(kl=kl.detach().mean().item(), clip_frac=clipped.float().mean().item(),
+                 cov_frac=chosen.float().mean().item(), entropy=-(p.exp() * p).sum(-1).mean().item())
     return loss, stats
 
 
@@ -1192,6 +1191,9 @@ def stage_rl(cfg, device):
     buffer, ve = deque(maxlen=BUFFER), {"all": [], "t<200": [], "t>=200": []}
     updates, evals = cfg.episodes // ROLLOUT_BATCH, []
     progress, u = Progress(updates, "rl", "updates"), 0
+
+    def steps(xs, dtype=torch.float32):  # per-trajectory arrays -> one tensor over all their steps
+        return torch.as_tensor(np.concatenate(xs), dtype=dtype, device=device)
     try:
         for u in range(1, updates + 1):
             ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // cfg.group_size)
@@ -1217,14 +1219,13 @@ def stage_rl(cfg, device):
             stats = []
             policy.train()
             for _ in range(cfg.ppo_epochs):
-                for mb in np.array_split(rng.permutation(len(trajs)), 4):
+                for mb in np.array_split(rng.permutation(len(trajs)), 4):   # 4 minibatches of 4
                     batch = [trajs[i] for i in mb]
                     logits, is_act = policy(batch)
-                    cat = lambda xs: torch.as_tensor(np.concatenate(xs), dtype=torch.float32, device=device)
-                    loss, s = ppo_loss(logits[is_act], torch.as_tensor(np.concatenate([b["actions"] for b in batch]), device=device),
-                                       cat([b["logp"] for b in batch]), cat([A[i] for i in mb]),
+                    loss, s = ppo_loss(logits[is_act], steps([b["actions"] for b in batch], torch.long),
+                                       steps([b["logp"] for b in batch]), steps([A[i] for i in mb]),
                                        torch.cat([ref_logp[offs[i]:offs[i + 1]] for i in mb]),
-                                       cat([np.full(lens[i], 1 / (len(mb) * lens[i])) for i in mb]), gen)
+                                       steps([np.full(lens[i], 1 / (len(mb) * lens[i])) for i in mb]), gen)
                     opt.zero_grad()
                     loss.backward()
                     torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)

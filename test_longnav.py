@@ -671,7 +671,7 @@ def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
     cov = (adv - adv.mean()) * (logp - logp.mean())
     ratio = torch.exp(logp - old)
     clipped = -adv * torch.clamp(ratio, 0.8, 1.28) > -adv * ratio
-    zero = per_step == 0
+    zero = per_step < 1e-7                          # only the KL round-off remains there
     k = max(1, int(2e-4 * n))
     assert s["cov_frac"] * n == pytest.approx(k)
     dead = zero & ~clipped                        # zero gradient but not explained by the PPO clip
