@@ -60,8 +60,8 @@ class Config:
     # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
     episodes: int = _opt(4000, "RL training episodes (the paper's budget)", lo=16)
     kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group) or timestep", ("constant", "trajectory", "timestep"))
-    sigma: float = _opt(30.0, "bandwidth of the timestep kernel, in steps (Eq. 10)", lo=1e-3)
-    gamma: float = _opt(0.95, "discount of the returns G (Eq. 4)", lo=0.0, hi=1.0)
+    sigma: float = _opt(30.0, "bandwidth of the timestep kernel, in steps (Eq. 9)", lo=1e-3)
+    gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
     group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group)", lo=1, hi=16)
     reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success (REINFORCE++ row)", ("dense", "sparse"))
     rl_lr: float = _opt(1e-4, "RL learning rate", lo=0.0)
@@ -156,10 +156,6 @@ class House:
         objs = np.array([(o.x, o.y, o.hx, o.hy) for o in self.objects], float).reshape(-1, 4)
         return np.concatenate([walls, objs]), np.r_[np.full(len(walls), WALL_R), np.zeros(len(objs))]
 
-    def room_at(self, x, y):
-        c, r = min(int(x // ROOM_M), self.cols - 1), min(int(y // ROOM_M), self.rows - 1)
-        return r * self.cols + c
-
     def room_center(self, r):
         return ((r % self.cols) + 0.5) * ROOM_M, ((r // self.cols) + 0.5) * ROOM_M
 
@@ -246,12 +242,19 @@ def _place(rng, cat, room, door_sides, others):
     return None
 
 
-def clearance(house, pts):
-    """Distance from each point (N, 2) to the nearest wall or object surface."""
-    box, radius = house.boxes
-    p = np.asarray(pts, float).reshape(-1, 1, 2)
-    q = np.maximum(np.abs(p - box[None, :, :2]) - box[None, :, 2:], 0)
-    return (np.sqrt((q ** 2).sum(-1)) - radius).min(1)
+def surface_distance(points, boxes, radii, reach):
+    """For a lattice of points (ny, nx, 2) spaced CELL apart, the distance from each to the nearest
+    box surface (boxes (x, y, hx, hy), rounded by radii); exact up to reach, beyond it some points
+    hold inf. Each box only touches its own window of the lattice, so a house costs milliseconds."""
+    d = np.full(points.shape[:2], np.inf)
+    x0, y0 = points[0, 0]
+    for (x, y, hx, hy), r in zip(boxes.tolist(), radii.tolist()):
+        ex, ey = hx + r + reach, hy + r + reach
+        i0, i1 = max(int((x - ex - x0) / CELL), 0), max(int((x + ex - x0) / CELL) + 2, 0)
+        j0, j1 = max(int((y - ey - y0) / CELL), 0), max(int((y + ey - y0) / CELL) + 2, 0)
+        q = np.maximum(np.abs(points[j0:j1, i0:i1] - (x, y)) - (hx, hy), 0)
+        np.minimum(d[j0:j1, i0:i1], np.sqrt((q ** 2).sum(-1)) - r, out=d[j0:j1, i0:i1])
+    return d
 
 
 _OFF = np.stack(np.meshgrid(np.arange(-1, 2), np.arange(-1, 2))).reshape(2, 9)  # 3x3 cell offsets
@@ -270,31 +273,16 @@ class Grid:
         self.nx, self.ny = int(round(W / CELL)), int(round(H / CELL))
         cx, cy = np.meshgrid((np.arange(self.nx) + 0.5) * CELL, (np.arange(self.ny) + 0.5) * CELL)
         self.centers = np.stack([cx, cy], -1)                        # (ny, nx, 2)
-        self.free = self.surface_distance(*house.boxes, AGENT_R) >= AGENT_R
+        self.free = surface_distance(self.centers, *house.boxes, AGENT_R) >= AGENT_R
         # a diagonal move passes closest to solids at its midpoint, a cell corner: it must fit there
-        corners = Grid.__new__(Grid)
-        corners.nx, corners.ny = self.nx + 1, self.ny + 1
-        cx, cy = np.meshgrid(np.arange(self.nx + 1) * CELL, np.arange(self.ny + 1) * CELL)
-        corners.centers = np.stack([cx, cy], -1)
-        corner_free = corners.surface_distance(*house.boxes, AGENT_R) >= AGENT_R
+        corners = np.stack(np.meshgrid(np.arange(self.nx + 1) * CELL, np.arange(self.ny + 1) * CELL), -1)
+        corner_free = surface_distance(corners, *house.boxes, AGENT_R) >= AGENT_R
         f, self.steps = np.pad(self.free, 1), []  # per neighbour: its cost where the move is allowed
         for dy, dx, cost in self.NEIGH:
             ok = self.free & f[1 + dy:1 + dy + self.ny, 1 + dx:1 + dx + self.nx]
             if dy and dx:
                 ok &= corner_free[(dy > 0):(dy > 0) + self.ny, (dx > 0):(dx > 0) + self.nx]
             self.steps.append((dy, dx, np.where(ok, cost, np.inf)))
-
-    def surface_distance(self, boxes, radii, reach):
-        """Per cell, the distance from its centre to the nearest box surface; exact up to reach
-        (beyond it some cells hold inf). Each box only touches its own window of cells."""
-        d = np.full((self.ny, self.nx), np.inf)
-        for (x, y, hx, hy), r in zip(boxes.tolist(), radii.tolist()):
-            ex, ey = hx + r + reach, hy + r + reach
-            i0, i1 = max(int((x - ex) / CELL), 0), min(int((x + ex) / CELL) + 1, self.nx)
-            j0, j1 = max(int((y - ey) / CELL), 0), min(int((y + ey) / CELL) + 1, self.ny)
-            q = np.maximum(np.abs(self.centers[j0:j1, i0:i1] - (x, y)) - (hx, hy), 0)
-            np.minimum(d[j0:j1, i0:i1], np.sqrt((q ** 2).sum(-1)) - r, out=d[j0:j1, i0:i1])
-        return d
 
     def field(self, seeds):
         """Geodesic distance (m) to the nearest seed; seeds: (..., ny, nx) initial values, inf
@@ -328,13 +316,6 @@ class Grid:
         v = np.where(inside, fld[jy, jx], np.inf)
         return (v + np.sqrt(((self.centers[jy, jx] - pts[:, None]) ** 2).sum(-1))).min(1)
 
-    def is_free(self, pts):
-        pts = np.asarray(pts, float).reshape(-1, 2)
-        ix, iy = np.floor(pts[:, 0] / CELL).astype(int), np.floor(pts[:, 1] / CELL).astype(int)
-        ok = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
-        return ok & self.free[np.clip(iy, 0, self.ny - 1), np.clip(ix, 0, self.nx - 1)]
-
-
 def goal_fields(grid, house, cats):
     """Per category, the geodesic distance through free space to the surface of its nearest object:
     seeds are the free cells touching an instance, seeded with their straight distance to it."""
@@ -342,7 +323,7 @@ def goal_fields(grid, house, cats):
     n_walls, seeds = len(house.walls), []
     for cat in cats:
         mine = np.r_[np.zeros(n_walls, bool), [o.cat == cat for o in house.objects]]
-        dist = grid.surface_distance(box[mine], radius[mine], AGENT_R + 1.5 * CELL)
+        dist = surface_distance(grid.centers, box[mine], radius[mine], AGENT_R + 1.5 * CELL)
         seeds.append(np.where(dist <= AGENT_R + 1.5 * CELL, dist, np.inf))
     return grid.field(np.stack(seeds))
 
@@ -362,19 +343,18 @@ class Body:
     def __init__(self, house):
         self.space = pymunk.Space()
         self.space.collision_slop, self.space.collision_bias = 1e-3, 1e-30  # mm slop, stiff push-out
-        self.shape_of = {}  # pymunk shape -> what the camera draws: a wall's colour, or an object
+        self.shape_of = {}  # pymunk shape -> (object index or -1, row of PALETTE the camera paints)
         for x0, y0, x1, y1, room in house.walls:
             s = pymunk.Segment(self.space.static_body, (x0, y0), (x1, y1), WALL_R)
             s.filter, s.friction = pymunk.ShapeFilter(categories=WALLS), 0.0
             self.space.add(s)
-            rgb = np.array(ROOM_TYPES[house.types[room]][0], float)
-            self.shape_of[s] = (None, rgb * 0.8 if x0 == x1 else rgb)   # walls facing +-x darker
+            self.shape_of[s] = (-1, 2 * list(ROOM_TYPES).index(house.types[room]) + (x0 == x1))
         for i, o in enumerate(house.objects):
             v = [(o.x - o.hx, o.y - o.hy), (o.x + o.hx, o.y - o.hy), (o.x + o.hx, o.y + o.hy), (o.x - o.hx, o.y + o.hy)]
             s = pymunk.Poly(self.space.static_body, v)
             s.filter, s.friction = pymunk.ShapeFilter(categories=OBJS), 0.0
             self.space.add(s)
-            self.shape_of[s] = (i, o)
+            self.shape_of[s] = (i, 2 * len(ROOM_TYPES) + list(OBJECTS).index(o.cat))
         self.body = pymunk.Body(1.0, float("inf"))  # infinite moment: contacts never spin the agent
         disc = pymunk.Circle(self.body, AGENT_R)
         disc.filter, disc.friction = pymunk.ShapeFilter(categories=AGENT), 0.0
@@ -415,13 +395,18 @@ class Body:
 
 
 # ============================================================================ camera
-IMG_H, IMG_W = 32, 64  # 64 rays (one per column) bound the camera near 5k frames/s on one core;
-#                        32 rows show object heights and slice sizes; 6 KB a frame keeps demos in RAM
+IMG_H, IMG_W = 48, 64  # 64 rays (one per column) keep the camera cheap; 4:3 as Habitat's 640 x 480,
+#                        whose 63 deg vertical view keeps low furniture in sight at stopping distance
 FOCAL = (IMG_W / 2) / math.tan(math.radians(HFOV_DEG) / 2)           # pixels, pinhole camera
 COL_ANGLES = np.arctan((IMG_W / 2 - (np.arange(IMG_W) + 0.5)) / FOCAL)  # column 0 looks left
 CEILING, FLOOR = np.array([205, 200, 190.0]), np.array([95, 85, 75.0])
 _ROWS, _COS = np.arange(IMG_H)[:, None] + 0.5, np.cos(COL_ANGLES)
 _BACKGROUND = np.where(_ROWS < IMG_H / 2, CEILING, FLOOR)[:, None, :].repeat(IMG_W, 1)
+# the camera's colours: per room type its wall colour, then 0.8 of it for walls facing +-x (a
+# shading cue for orientation); then per object category its colour; HEIGHTS alike
+PALETTE = np.array([f * np.array(c, float) for c, _ in ROOM_TYPES.values() for f in (1.0, 0.8)]
+                   + [c for c, _, _ in OBJECTS.values()] + [(0, 0, 0)], float)
+HEIGHTS = np.array([0.0] * 2 * len(ROOM_TYPES) + [h for _, _, h in OBJECTS.values()] + [0.0])
 _BOTH, _WALLS_ONLY = pymunk.ShapeFilter(mask=WALLS | OBJS), pymunk.ShapeFilter(mask=WALLS)
 
 
@@ -439,20 +424,20 @@ def render(body, house):
     th = math.radians(body.heading * TURN_DEG)
     ray = float(np.hypot(*house.size)) + 1.0
     ends = np.stack([x + ray * np.cos(th + COL_ANGLES), y + ray * np.sin(th + COL_ANGLES)], 1).tolist()
-    wall_d, wall_rgb = [0.0] * IMG_W, [None] * IMG_W
-    obj_d, obj_h, obj_rgb = [np.inf] * IMG_W, [0.0] * IMG_W, [(0, 0, 0)] * IMG_W
+    wall_d, wall_c, obj_d, obj_c = [0.0] * IMG_W, [0] * IMG_W, [np.inf] * IMG_W, [-1] * IMG_W
     seen, q, shape_of = [], body.space.segment_query_first, body.shape_of
     for c, end in enumerate(ends):
         hit = q((x, y), end, 0.0, _BOTH)
-        idx, what = shape_of[hit.shape]
-        if idx is not None:  # an object: note it, then find the wall behind it
-            obj_d[c], obj_rgb[c], obj_h[c] = hit.alpha * ray, OBJECTS[what.cat][0], OBJECTS[what.cat][2]
-            seen.append((what.cat, hit.point.x, hit.point.y, idx))
+        idx, colour = shape_of[hit.shape]
+        if idx >= 0:  # an object: note it, then find the wall behind it
+            obj_d[c], obj_c[c] = hit.alpha * ray, colour
+            seen.append((house.objects[idx].cat, hit.point.x, hit.point.y, idx))
             hit = q((x, y), end, 0.0, _WALLS_ONLY)
-            what = shape_of[hit.shape][1]
-        wall_d[c], wall_rgb[c] = hit.alpha * ray, what
+            colour = shape_of[hit.shape][1]
+        wall_d[c], wall_c[c] = hit.alpha * ray, colour
     wall_z = np.maximum(np.array(wall_d) * _COS, 1e-3)   # perpendicular depth: no fish-eye
-    obj_z, obj_h, wall_rgb, obj_rgb = np.array(obj_d) * _COS, np.array(obj_h), np.array(wall_rgb), np.array(obj_rgb, float)
+    obj_z, obj_c = np.array(obj_d) * _COS, np.array(obj_c)
+    wall_rgb, obj_rgb, obj_h = PALETTE[wall_c], PALETTE[obj_c], HEIGHTS[obj_c]
     img = _BACKGROUND
     top, bot = IMG_H / 2 - FOCAL * (WALL_H - CAM_H) / wall_z, IMG_H / 2 + FOCAL * CAM_H / wall_z
     img = np.where(((_ROWS >= top) & (_ROWS < bot))[..., None], (wall_rgb * shade(wall_z)[:, None])[None], img)
@@ -648,7 +633,7 @@ SLOT_ACT, SLOT_INSTR = N_PATCH, N_PATCH + 1
 
 
 def prune_features(frames):
-    """The vectors online pruning compares (Eq. 8): each strip's pixels pooled 4 x 2, centred and
+    """The vectors online pruning compares (Eq. 6): each strip's pixels pooled 4 x 2, centred and
     unit-normalised. The paper compares x_t with cached keys from a frozen vision encoder; our
     encoder learns from scratch, so we compare its frozen input instead. Masks then depend only
     on the frames, never on the weights: a trajectory's mask is fixed once recorded."""
@@ -659,7 +644,7 @@ def prune_features(frames):
 
 
 class Pruner:
-    """Online token pruning (Eq. 7-8) for a batch of episodes: a visual token is kept iff its
+    """Online token pruning (Eq. 6) for a batch of episodes: a visual token is kept iff its
     maximum cosine similarity to the kept visual tokens of earlier steps is below delta. Causal by
     construction; the first frame is always kept whole; delta >= 1 keeps everything."""
 
@@ -677,7 +662,7 @@ class Pruner:
         if N:
             sim = feats @ self.hist[:, :N].transpose(1, 2)                       # (B, P, N)
             sim.masked_fill_(torch.arange(N, device=feats.device) >= self.n[:, None, None], -2.0)
-            keep = sim.amax(-1) < self.delta                                      # Eq. (8)
+            keep = sim.amax(-1) < self.delta                                      # Eq. (6)
         keep &= live[:, None]
         order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)        # kept first
         idx = self.n[:, None] + torch.arange(N_PATCH, device=feats.device)
@@ -728,8 +713,8 @@ class Block(nn.Module):
 
 class Policy(nn.Module):
     """A tiny decoder-only VLA. An episode is one conversation (Eq. 2): the instruction token, then
-    per step t the kept visual tokens f_t of frame v_t (Eq. 6-8) and the token e_{t-1} of the
-    previous action. The action distribution (Eq. 9) is read at e_{t-1}, the step's last token, so
+    per step t the kept visual tokens f_t of frame v_t (Eq. 5-7) and the token e_{t-1} of the
+    previous action. The action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so
     it sees the current frame. Each token carries its step index (sinusoidal) and its slot (which
     strip, action or instruction), so removing pruned tokens never changes what the rest mean."""
 
@@ -741,18 +726,20 @@ class Policy(nn.Module):
         self.instr = nn.Embedding(len(CATEGORIES), d_model)
         self.slot = nn.Embedding(N_PATCH + 2, d_model)
         t = torch.arange(max_steps + 1)[:, None] / 10_000 ** (torch.arange(0, d_model, 2) / d_model)
-        self.register_buffer("steppos", torch.cat([t.sin(), t.cos()], 1), persistent=False)
+        self.register_buffer("steppos", 0.1 * torch.cat([t.sin(), t.cos()], 1), persistent=False)
         self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
         self.ln, self.head = nn.LayerNorm(d_model), nn.Linear(d_model, len(ACTIONS))
+        for e in (self.act, self.instr, self.slot):  # small, as in GPT: the picture must dominate
+            nn.init.normal_(e.weight, std=0.02)
 
     def tokens(self, frames, prev, t, keep, cat):
         """Tokens of N steps (N, P + 2, d) and their validity: [instruction (valid at t = 0 only),
         P visual tokens (valid where kept), previous action]."""
         N = frames.shape[0]
-        strips = frames.float().div(255).view(N, IMG_H, N_PATCH, PATCH_W, 3).transpose(1, 2).reshape(N, N_PATCH, -1)
+        strips = frames.float().div(255).sub(0.5).view(N, IMG_H, N_PATCH, PATCH_W, 3).transpose(1, 2).reshape(N, N_PATCH, -1)
         s = self.slot.weight
         x = torch.cat([(self.instr(cat) + s[SLOT_INSTR])[:, None],
-                       self.patch(strips) + s[:N_PATCH],                         # x_t = E(v_t), Eq. (6)
+                       self.patch(strips) + s[:N_PATCH],                         # x_t = E(v_t), Eq. (5)
                        (self.act(prev) + s[SLOT_ACT])[:, None]], 1)             # e_{t-1} = D(a_{t-1})
         valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
         return x + self.steppos[t][:, None], valid
@@ -945,13 +932,13 @@ class LengthSampler:
 
 
 def il_loss(logits, targets, is_act):
-    """Eq. (12): negative log-likelihood of the demonstrated actions, only at action tokens."""
+    """Eq. (10): negative log-likelihood of the demonstrated actions, only at action tokens."""
     return F.cross_entropy(logits[is_act], targets[is_act])
 
 
 # ============================================================================ HAPO
 def discounted_returns(r, gamma):
-    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 4)."""
+    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 3)."""
     G, acc = np.zeros(len(r)), 0.0
     for t in range(len(r) - 1, -1, -1):
         acc = r[t] + gamma * acc
@@ -961,10 +948,10 @@ def discounted_returns(r, gamma):
 
 def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma=0.95, loo=True,
                     outcome=False, norm="batch"):
-    """Horizon-adaptive advantages (Eq. 4, 5, 10, 13) for the last n_new trajectories of a buffer.
+    """Horizon-adaptive advantages (Eq. 3, 4, 9, 11) for the last n_new trajectories of a buffer.
 
-    The baseline V(s_t^i) is a kernel regression of returns over the buffer (Eq. 5): the feature f
-    of a step is a discrete bin (its time step t for the Gaussian `timestep` kernel, Eq. 10; its
+    The baseline V(s_t^i) is a kernel regression of returns over the buffer (Eq. 4): the feature f
+    of a step is a discrete bin (its time step t for the Gaussian `timestep` kernel, Eq. 9; its
     episode for the `trajectory` kernel, GRPO's group; one bin for `constant`, sigma = inf), so the
     sums over (j, t') collapse into per-bin totals S and counts N, and leave-one-out (j != i)
     subtracts trajectory i's own samples: cost (steps) x (bins), no loop over pairs. Regression
@@ -973,17 +960,17 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     return, as verl's RLOO does for a group of one.
 
     Normalisation of A = G - V over the n_new trajectories: "batch" whitens over every step (Eq.
-    13, REINFORCE++, verl's unbiased variance, eps 1e-8); "group" standardises per episode group
+    11, REINFORCE++, verl's unbiased variance, eps 1e-8); "group" standardises per episode group
     with each trajectory counted once (GRPO: unbiased std, eps 1e-6); "none". One difference from
     verl: without leave-one-out a lone trajectory is its own group's baseline, so its advantage is
     0 (no comparison, no signal), where verl's GRPO passes the raw score (mean 0, std 1). Special cases, proved in the tests: constant + batch = REINFORCE++; trajectory +
     outcome + no leave-one-out + group = GRPO; trajectory + outcome + leave-one-out + none = RLOO.
     Returns (advantages, returns G, baselines V) for the new trajectories, one array each."""
-    G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (4)
+    G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (3)
     lens = np.array([len(g) for g in G])
     if kernel == "timestep":
         ts = np.arange(lens.max())
-        K = np.exp(-(ts[:, None] - ts[None]) ** 2 / (2 * sigma ** 2))                # Eq. (10)
+        K = np.exp(-(ts[:, None] - ts[None]) ** 2 / (2 * sigma ** 2))                # Eq. (9)
         feat = [np.arange(n) for n in lens]
     elif kernel == "trajectory":
         _, gid = np.unique(np.asarray(groups), return_inverse=True)
@@ -1002,10 +989,10 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
         num, den = Kq @ S, Kq @ N
         if loo:                                                                       # j != i
             num, den = num - Kq[:, xs[i]] @ ys[i], den - Kq[:, xs[i]].sum(1)
-        v = np.where(den > 1e-12, num / np.maximum(den, 1e-300), 0.0)                # Eq. (5)
+        v = np.where(den > 1e-12, num / np.maximum(den, 1e-300), 0.0)                # Eq. (4)
         V.append(v)
-        A.append(G[i] - v)                                                            # Eq. (4)
-    if norm == "batch":                                                               # Eq. (13)
+        A.append(G[i] - v)                                                            # Eq. (3)
+    if norm == "batch":                                                               # Eq. (11)
         flat = np.concatenate(A)
         var = flat.var(ddof=1) if len(flat) > 1 else 0.0
         A = [(a - flat.mean()) / np.sqrt(var + 1e-8) for a in A]
@@ -1033,14 +1020,14 @@ ROLLOUT_BATCH, BUFFER = 16, 256                                       # new traj
 
 
 def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_ratio=COV_RATIO):
-    """The HAPO objective (Eq. 13) as a loss, over the valid steps of a batch of trajectories.
+    """The HAPO objective (Eq. 11) as a loss, over the valid steps of a batch of trajectories.
 
     rho = pi_theta / pi_old (the policy that collected the rollout; the reference only enters the
     KL); asymmetric clip [1 - 0.2, 1 + 0.28]; dual clip: for A < 0 the loss is capped at -3 A; full
     KL(pi_theta || pi_ref) over the four actions, beta = 0.001; ClipCov: among steps whose ratio is
     not clipped and whose covariance (A - mean A)(logp - mean logp) lies in (lb, ub), a random
     ratio of them gets no gradient (at least one). weight holds 1 / (B |tau_i|) per step, so the
-    sum is Eq. 13's mean over each trajectory, then over trajectories."""
+    sum is Eq. 11's mean over each trajectory, then over trajectories."""
     logp_all = F.log_softmax(logits, -1)
     logp = logp_all.gather(1, actions[:, None])[:, 0]
     ratio = torch.exp(torch.clamp(logp - logp_old, -20, 20))

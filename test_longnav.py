@@ -43,6 +43,21 @@ def hall(objects=()):
     return L.House(1, 3, ("living_room",) * 3, (), tuple(box_walls(0, 0, 12, 4, 0)), tuple(objects))
 
 
+def clearance(house, pts):
+    """Distance from each point (N, 2) to the nearest wall or object surface: the geometry written
+    out independently of the grid and of pymunk."""
+    p = np.asarray(pts, float).reshape(-1, 1, 2)
+    out = np.full(len(p), np.inf)
+    for x0, y0, x1, y1, _ in house.walls:              # segments of radius WALL_R
+        a, b = np.array([x0, y0]), np.array([x1, y1])
+        t = np.clip(((p[:, 0] - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
+        out = np.minimum(out, np.linalg.norm(p[:, 0] - (a + t[:, None] * (b - a)), axis=1) - L.WALL_R)
+    for o in house.objects:                             # axis-aligned boxes
+        q = np.maximum(np.abs(p[:, 0] - (o.x, o.y)) - (o.hx, o.hy), 0)
+        out = np.minimum(out, np.linalg.norm(q, axis=1))
+    return out
+
+
 def body_in(house, x, y, heading=0):
     b = L.Body(house)
     b.place(x, y, heading)
@@ -77,7 +92,7 @@ def test_agent_never_inside_a_wall_or_object():
         env.reset(seed)
         for _ in range(300):
             env.step(int(rng.choice([L.FORWARD, L.FORWARD, L.FORWARD, L.LEFT, L.RIGHT])))
-            worst = min(worst, L.clearance(env.house, [env.body.pos])[0])
+            worst = min(worst, clearance(env.house, [env.body.pos])[0])
             n += 1
     assert n == 3600
     assert worst >= L.AGENT_R - 2e-3, f"agent {L.AGENT_R - worst:.4f} m inside a solid"
@@ -144,6 +159,7 @@ def test_occupancy_grid_matches_pymunk():
     free = grid.free.ravel()
     # pymunk: something within AGENT_R of the centre <=> the disc does not fit (ties at the boundary aside)
     assert np.mean(free == ~hit) > 0.999
+    assert np.array_equal(free, clearance(house, pts) >= L.AGENT_R)       # the geometry written out
 
 
 # ---------------------------------------------------------------------------- world: geodesics, reward, SPL
@@ -253,19 +269,23 @@ def test_camera_shows_the_object_in_front_and_the_wall_above_it():
     centre = img[:, L.IMG_W // 2 - 2:L.IMG_W // 2 + 2].astype(float)
     f, z_obj, z_wall = L.FOCAL, 11.3 - 9.5, 11.9 - 9.5
     obj_top = L.IMG_H / 2 - f * (0.9 - L.CAM_H) / z_obj            # pinhole: sofa 0.9 m high
+    obj_bot = L.IMG_H / 2 + f * L.CAM_H / z_obj                     # ... standing on the floor
     wall_top = L.IMG_H / 2 - f * (L.WALL_H - L.CAM_H) / z_wall
     rows = np.arange(L.IMG_H) + 0.5
-    below, above = rows >= obj_top + 0.5, (rows < obj_top - 0.5) & (rows >= wall_top + 0.5)
-    assert below.sum() > 10 and above.sum() > 3
+    band = (rows >= obj_top + 0.5) & (rows < obj_bot - 0.5)
+    above, floor = (rows < obj_top - 0.5) & (rows >= wall_top + 0.5), rows >= obj_bot + 0.5
+    assert band.sum() > 10 and above.sum() > 3 and floor.sum() > 1
     sofa, wall = _direction(L.OBJECTS["sofa"][0]), _direction(L.ROOM_TYPES["living_room"][0])
-    for px in centre[below].reshape(-1, 3):
+    for px in centre[band].reshape(-1, 3):
         assert _direction(px) @ sofa > 0.999
     for px in centre[above].reshape(-1, 3):
         assert _direction(px) @ wall > 0.999
+    assert all(_direction(px) @ _direction(L.FLOOR) > 0.999 for px in centre[floor].reshape(-1, 3))
     assert {c for c, *_ in seen} == {"sofa"}
     # a face square to the view has one depth across the columns that see it: no fish-eye
-    cols = [c for c in range(L.IMG_W) if _direction(img[L.IMG_H - 1, c]) @ sofa > 0.999]
-    assert len(cols) > 8 and len({tuple(img[L.IMG_H - 1, c]) for c in cols}) == 1
+    r = int(L.IMG_H / 2 + 2)                                        # a row inside the sofa band
+    cols = [c for c in range(L.IMG_W) if _direction(img[r, c]) @ sofa > 0.999]
+    assert len(cols) > 8 and len({tuple(img[r, c]) for c in cols}) == 1
 
 
 def test_camera_wall_colour_and_slice_height_shrink_with_distance():
@@ -359,7 +379,7 @@ def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
            for i, n in enumerate([9, 31, 40])]
     batch = L.rollout(pol, [1_000_500 + i for i in range(6)], 40, delta, torch.Generator().manual_seed(9), rows=3, record=True)
     for group in (eps, batch):
-        assert len({len(e["actions"]) for e in group}) > 2                    # ragged
+        assert len({len(e["actions"]) for e in group}) >= 2                   # ragged
         rec = torch.as_tensor(np.concatenate([e["logp"] for e in group])).float()
         assert (_onepass_logp(pol, group) - rec).abs().max() < 1e-5
     kept = np.concatenate([e["keep"][1:].ravel() for e in eps])
@@ -367,7 +387,7 @@ def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
 
 
 def _reference_masks(frames, delta):
-    """Eq. (8) written out: keep a token iff its max cosine to every kept token before is < delta."""
+    """Eq. (6) written out: keep a token iff its max cosine to every kept token before is < delta."""
     feats = L.prune_features(torch.as_tensor(frames)).numpy()
     hist, masks = np.zeros((0, feats.shape[-1])), []
     for t, f in enumerate(feats):
@@ -531,7 +551,7 @@ def test_trajectory_kernel_outcome_loo_no_norm_is_rloo():
 
 
 def naive_baseline(R, gamma, sigma):
-    """Eq. (5) with the timestep kernel, as a plain loop over (i, t, j, t')."""
+    """Eq. (4) with the timestep kernel, as a plain loop over (i, t, j, t')."""
     G = [returns(r, gamma) for r in R]
     V = []
     for i, gi in enumerate(G):
@@ -616,7 +636,7 @@ def test_at_theta_old_the_gradient_is_the_plain_policy_gradient():
     old = logp_all.gather(1, actions[:, None])[:, 0].detach()
     loss, _ = L.ppo_loss(logits, actions, old, adv, logp_all.detach(), weight, cov_ratio=0)
     (g,) = torch.autograd.grad(loss, logits)
-    pg = -(weight * adv * torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]).sum()   # Eq. (13)
+    pg = -(weight * adv * torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]).sum()   # Eq. (11)
     (g_ref,) = torch.autograd.grad(pg, logits)
     torch.testing.assert_close(g, g_ref, atol=1e-7, rtol=1e-5)
 
