@@ -538,6 +538,8 @@ class NavEnv:
         self.body.act(int(action))
         self.path += math.dist(before, self.body.pos)
         d_prev, self.d = self.d, float(self.grid.lookup(self.goal, self.body.pos)[0])
+        if not math.isfinite(self.d):  # squeezed into a gap narrower than a grid cell: no free
+            self.d = d_prev            # cell around it, so hold the last distance (no progress)
         self.steps += 1
         terminated = action == STOP
         truncated = not terminated and self.steps >= self.max_steps

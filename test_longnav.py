@@ -98,6 +98,16 @@ def test_agent_never_inside_a_wall_or_object():
     assert worst >= L.AGENT_R - 2e-3, f"agent {L.AGENT_R - worst:.4f} m inside a solid"
 
 
+def test_reward_stays_finite_where_the_grid_sees_no_free_cell():
+    env = L.NavEnv()
+    env.reset(1_000_917)
+    x, y = 15.592506350946113, 6.989926641600181      # a 0.45 m gap between furniture, found by a random walk
+    assert np.isinf(env.grid.lookup(env.goal, [(x, y)])[0])
+    env.body.place(x, y, 0)
+    _, r, *_ = env.step(L.LEFT)
+    assert r == pytest.approx(-0.01) and np.isfinite(env.d)
+
+
 def test_forward_moves_a_quarter_metre_in_free_space():
     b = body_in(hall(), 3.0, 2.0, heading=0)
     for k in range(1, 9):
