@@ -1235,12 +1235,15 @@ def stage_rl(cfg, device):
     save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
     after = evaluate(policy, cfg, name)
     label = {"constant": "HAPO (sigma=inf)", "trajectory": "HAPO (per-traj)", "timestep": f"HAPO (sigma={cfg.sigma:g})"}[cfg.kernel]
+    if cfg.reward == "sparse":  # the paper's REINFORCE++ row: one baseline for all, 1/0 outcome
+        label = "REINFORCE++ (sparse)" if cfg.kernel == "constant" else label + " sparse"
     print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + cfg.eval_episodes - 1}), SR / SPL in %:")
-    table([("SFT", before), (label + (" sparse" if cfg.reward == "sparse" else ""), after)])
+    table([("SFT", before), (label, after)])
     value_error = {k: float(np.mean(v)) if v else None for k, v in ve.items()}
     print(f"value error |G - V|: " + ", ".join(f"{k} {v:.3f}" if v is not None else f"{k} -" for k, v in value_error.items()))
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
-    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma, reward=cfg.reward, before=before, after=after,
+    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if cfg.kernel == "timestep" else None, reward=cfg.reward,
+                             row=label, before=before, after=after,
                              value_error=value_error, episodes=u * ROLLOUT_BATCH, evals=evals,
                              seconds=round(time.time() - t0, 1)), metrics)
 
