@@ -21,6 +21,7 @@ import hashlib
 import json
 import math
 import os
+import signal
 import struct
 import sys
 import time
@@ -1375,9 +1376,16 @@ def stage_bench(cfg, device):
 
 
 # ============================================================================ CLI
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv=None):
     cfg = parse_args(argv)
     device = pick_device(cfg.device)
+    if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (see the stages)
+        signal.signal(signal.SIGINT, _interrupt)
+        signal.signal(signal.SIGTERM, _interrupt)
     return {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}[cfg.stage](cfg, device)
 
 
