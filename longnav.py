@@ -1360,14 +1360,16 @@ def stage_bench(cfg, device):
     print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in turns))
     print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
     print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
-    # 3. pruning: tokens kept, latency at 400 turns, success of the SFT checkpoint (if any)
+    # 3. pruning: tokens kept on demonstrations, latency at 400 turns, success of the SFT checkpoint
     pruning, n_eval = [], min(cfg.eval_episodes, 100)
+    demos = [demonstrate(TRAIN_SEEDS + k)["frames"] for k in range(10)]
     for delta in sorted({1.0, 0.98, cfg.delta, 0.9}, reverse=True):
         c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
-        kept = float(np.mean(np.concatenate([prune_masks(frames, delta)[1:].ravel()])))
+        kept = float(np.mean(np.concatenate([prune_masks(f, delta)[1:].ravel() for f in demos])))
         sr = evaluate(policy, c, f"delta {delta}")["sr"] if os.path.exists(ck) else None
         pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=cached_ms(delta)["400"], sr=sr))
-    print(f"pruning (SR on {n_eval} held-out episodes{'' if os.path.exists(ck) else ': no SFT checkpoint, SR not measured'}):")
+    print(f"pruning (tokens kept on 10 demonstrations; SR on {n_eval} held-out episodes"
+          f"{'' if os.path.exists(ck) else ': no SFT checkpoint, SR not measured'}):")
     for p in pruning:
         print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  {p['step_ms']:6.2f} ms/step at 400 turns  "
               f"SR {p['sr'] if p['sr'] is None else round(p['sr'], 1)}")
