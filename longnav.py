@@ -317,6 +317,7 @@ class Grid:
         v = np.where(inside, fld[jy, jx], np.inf)
         return (v + np.sqrt(((self.centers[jy, jx] - pts[:, None]) ** 2).sum(-1))).min(1)
 
+
 def goal_fields(grid, house, cats):
     """Per category, the geodesic distance through free space to the surface of its nearest object:
     seeds are the free cells touching an instance, seeded with their straight distance to it."""
@@ -966,8 +967,9 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     11, REINFORCE++, verl's unbiased variance, eps 1e-8); "group" standardises per episode group
     with each trajectory counted once (GRPO: unbiased std, eps 1e-6); "none". One difference from
     verl: without leave-one-out a lone trajectory is its own group's baseline, so its advantage is
-    0 (no comparison, no signal), where verl's GRPO passes the raw score (mean 0, std 1). Special cases, proved in the tests: constant + batch = REINFORCE++; trajectory +
-    outcome + no leave-one-out + group = GRPO; trajectory + outcome + leave-one-out + none = RLOO.
+    0 (no comparison, no signal), where verl's GRPO passes the raw score (mean 0, std 1).
+    Special cases, proved in the tests: constant + batch = REINFORCE++; trajectory + outcome + no
+    leave-one-out + group = GRPO; trajectory + outcome + leave-one-out + none = RLOO.
     Returns (advantages, returns G, baselines V) for the new trajectories, one array each."""
     G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (3)
     lens = np.array([len(g) for g in G])
