@@ -53,7 +53,7 @@ class Config:
     delta: float = _opt(0.995, "pruning threshold: a visual token is kept if max cosine < delta (1 keeps all)", lo=0.0, hi=1.0)
     eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)", lo=1)
     # imitation warm-up (Section IV-C, appendix "SFT")
-    demos: int = _opt(1200, "demonstrations generated on training houses", lo=1)
+    demos: int = _opt(1600, "demonstrations generated on training houses", lo=1)
     sft_steps: int = _opt(500, "imitation gradient steps", lo=1)
     batch: int = _opt(8, "trajectories per imitation step", lo=1)
     lr: float = _opt(1e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
@@ -66,7 +66,7 @@ class Config:
     group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group)", lo=1, hi=16)
     reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success (REINFORCE++ row)", ("dense", "sparse"))
     rl_lr: float = _opt(1e-4, "RL learning rate", lo=0.0)
-    ppo_epochs: int = _opt(2, "passes over each batch of 16 new trajectories", lo=1)
+    ppo_epochs: int = _opt(1, "passes over each batch of 16 new trajectories", lo=1)
     eval_every: int = _opt(0, "RL updates between held-out evaluations (0: only before and after)", lo=0)
     # model (defaults sized for a CPU)
     d_model: int = _opt(64, "transformer width", lo=8)
@@ -565,8 +565,9 @@ class Demonstrator:
     It knows the floor plan (rooms, their types, the occupancy grid) but not where objects are. It
     visits rooms by the room-type prior for the target first and nearest next, scans on entering
     (the paper's "panoramic scanning"), and only once its own camera shows the target does it plan a
-    path, to the surface points it saw, and STOP inside the success region. Randomness: room
-    choice noise, scan lengths and directions, occasional random turns, the stopping distance."""
+    path, to the surface points it saw, and STOP inside the success region, looking at it (it turns
+    towards what it saw first, as a person calling STOP would). Randomness: room choice noise, scan
+    lengths and directions, occasional random turns, the stopping distance."""
 
     def __init__(self, env, rng):
         self.env, self.rng = env, rng
@@ -574,7 +575,7 @@ class Demonstrator:
         self.prior = [ROOM_TYPES[t][1].get(env.category, 0.0) for t in h.types]
         self.visited, self.room, self.scan, self.seen_ids, self.target = set(), None, 0, set(), None
         self.scan_dir, self.stop_within = LEFT, rng.uniform(0.35, 0.85)
-        self.path, self.last, self.points = None, None, []
+        self.path, self.last, self.points, self.face_turns = None, None, [], 0
 
     def act(self):
         env, rng = self.env, self.rng
@@ -587,6 +588,11 @@ class Demonstrator:
             self.last = None  # bumped into something (or a little noise while searching): turn
             return int(rng.choice([LEFT, RIGHT]))
         a = self._explore() if self.target is None else greedy_action(env.body, env.grid, self.target, self.stop_within)
+        if a == STOP and not any(c == env.category for c, *_ in env.seen) and self.face_turns < 12:
+            self.face_turns += 1  # arrived but not looking at it: turn towards the nearest point seen
+            x, y = env.body.pos
+            px, py = min(self.points, key=lambda p: math.dist(p, (x, y)))
+            a = LEFT if (math.degrees(math.atan2(py - y, px - x)) - env.body.heading * TURN_DEG) % 360 < 180 else RIGHT
         self.last = env.body.pos if a == FORWARD else None
         return a
 
@@ -684,12 +690,24 @@ def prune_masks(frames, delta):
 
 class KVCache:
     """Per-layer keys and values of a batch of conversations, pre-allocated, with one length per
-    row: a step appends only its own (kept) tokens and attends to everything before (Eq. 2)."""
+    row: a step appends only its own (kept) tokens and attends to everything before (Eq. 2).
+    Stored (layers, rows, heads, capacity, head_dim): a step reads a view, not a copy."""
 
     def __init__(self, layers, rows, capacity, heads, head_dim, device):
-        self.k = torch.zeros(layers, rows, capacity, heads, head_dim, device=device)
+        self.k = torch.zeros(layers, rows, heads, capacity, head_dim, device=device)
         self.v = torch.zeros_like(self.k)
         self.n = torch.zeros(rows, dtype=torch.long, device=device)
+
+
+def rope(x, pos):
+    """Rotary positions (RoPE) over the step index: pairs of channels of q and k turn by angles
+    proportional to t, so attention scores depend on how many steps apart two tokens are, and the
+    tokens of one step share one position (as Qwen2-VL's M-RoPE gives a frame one temporal index).
+    x: (B, S, heads, head_dim), pos: (B, S) step indices."""
+    hd = x.shape[-1]
+    angle = pos[..., None, None].float() / 100 ** (torch.arange(0, hd, 2, device=x.device) / hd)
+    x1, x2, c, s = x[..., 0::2], x[..., 1::2], angle.cos(), angle.sin()
+    return torch.stack([x1 * c - x2 * s, x1 * s + x2 * c], -1).flatten(-2)
 
 
 class Block(nn.Module):
@@ -702,15 +720,16 @@ class Block(nn.Module):
         self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
 
-    def forward(self, x, mask, cache=None, layer=0, idx=None):
+    def forward(self, x, pos, mask, cache=None, layer=0, idx=None):
         B, S, d = x.shape                                          # mask: (B, S, L), None = causal
         q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.heads, d // self.heads).unbind(2)
+        q, k = rope(q, pos), rope(k, pos)                          # cached keys are stored rotated
+        q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)         # (B, heads, S, hd)
         if cache is not None:
             rows = torch.arange(B, device=x.device)[:, None]
-            cache.k[layer][rows, idx], cache.v[layer][rows, idx] = k, v
-            k, v = cache.k[layer][:, :mask.shape[-1]], cache.v[layer][:, :mask.shape[-1]]
-        y = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
-                                           attn_mask=None if mask is None else mask[:, None], is_causal=mask is None)
+            cache.k[layer][rows, :, idx], cache.v[layer][rows, :, idx] = k.transpose(1, 2), v.transpose(1, 2)
+            k, v = cache.k[layer][:, :, :mask.shape[-1]], cache.v[layer][:, :, :mask.shape[-1]]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=None if mask is None else mask[:, None], is_causal=mask is None)
         x = x + self.proj(y.transpose(1, 2).reshape(B, S, d))
         return x + self.mlp(self.ln2(x))
 
@@ -719,58 +738,65 @@ class Policy(nn.Module):
     """A tiny decoder-only VLA. An episode is one conversation (Eq. 2): the instruction token, then
     per step t the kept visual tokens f_t of frame v_t (Eq. 5-7) and the token e_{t-1} of the
     previous action. The action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so
-    it sees the current frame. Each token carries its step index (sinusoidal) and its slot (which
-    strip, action or instruction), so removing pruned tokens never changes what the rest mean."""
+    it sees the current frame; that token also carries the goal, as a multi-turn prompt restates it
+    each turn. Positions: every token has its step index (RoPE, in the attention) and its slot
+    (which strip, action or instruction), so removing pruned tokens never changes what the rest mean."""
 
-    def __init__(self, d_model=64, layers=2, heads=4, max_steps=EVAL_STEPS):
+    def __init__(self, d_model=64, layers=2, heads=4):
         super().__init__()
         self.dims = dict(d_model=d_model, layers=layers, heads=heads)
-        self.patch = nn.Linear(IMG_H * PATCH_W * 3, d_model)           # E: a strip -> a visual token
+        # E: a strip -> a visual token. Each 4 x 4 pixel patch goes through one small shared layer (a
+        # non-linear colour detector: a linear map of the whole strip learns "my target's colour is
+        # here" far more slowly), then the strip's 24 patch features are mixed into one token.
+        self.pix = nn.Linear(4 * 4 * 3, 32)
+        self.patch = nn.Linear(32 * (IMG_H // 4) * (PATCH_W // 4), d_model)
         self.act = nn.Embedding(len(ACTIONS) + 1, d_model)             # D: previous action (or START)
         self.instr = nn.Embedding(len(CATEGORIES), d_model)
         self.slot = nn.Embedding(N_PATCH + 2, d_model)
-        t = torch.arange(max_steps + 1)[:, None] / 10_000 ** (torch.arange(0, d_model, 2) / d_model)
-        self.register_buffer("steppos", 0.1 * torch.cat([t.sin(), t.cos()], 1), persistent=False)
         self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
         self.ln, self.head = nn.LayerNorm(d_model), nn.Linear(d_model, len(ACTIONS))
         for e in (self.act, self.instr, self.slot):  # small, as in GPT: the picture must dominate
             nn.init.normal_(e.weight, std=0.02)
 
-    def tokens(self, frames, prev, t, keep, cat):
-        """Tokens of N steps (N, P + 2, d) and their validity: [instruction (valid at t = 0 only),
-        P visual tokens (valid where kept), previous action]."""
-        N = frames.shape[0]
-        strips = frames.float().div(255).sub(0.5).view(N, IMG_H, N_PATCH, PATCH_W, 3).transpose(1, 2).reshape(N, N_PATCH, -1)
-        s = self.slot.weight
-        x = torch.cat([(self.instr(cat) + s[SLOT_INSTR])[:, None],
-                       self.patch(strips) + s[:N_PATCH],                         # x_t = E(v_t), Eq. (5)
-                       (self.act(prev) + s[SLOT_ACT])[:, None]], 1)             # e_{t-1} = D(a_{t-1})
-        valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
-        return x + self.steppos[t][:, None], valid
+    @property
+    def device(self):
+        return self.head.weight.device
 
-    def trunk(self, x, mask, cache=None, idx=None):
+    def tokens(self, frames, prev, t, keep, cat):
+        """Tokens of N steps (N, P + 2, d), their validity and step index: [instruction (valid at
+        t = 0 only), P visual tokens (valid where kept; only those are encoded), previous action]."""
+        N, s = frames.shape[0], self.slot.weight
+        pix = frames.view(N, IMG_H // 4, 4, N_PATCH, PATCH_W // 4, 4, 3).permute(0, 3, 1, 4, 2, 5, 6)[keep]
+        pix = pix.flatten(3).float().div(255).sub(0.5)                      # (kept, H/4, W/4P, 4 * 4 * 3)
+        vis = torch.zeros(N, N_PATCH, s.shape[1], device=s.device)
+        vis[keep] = self.patch(F.gelu(self.pix(pix)).flatten(1))                   # x_t = E(v_t), Eq. (5)
+        x = torch.cat([(self.instr(cat) + s[SLOT_INSTR])[:, None], vis + s[:N_PATCH],
+                       (self.act(prev) + self.instr(cat) + s[SLOT_ACT])[:, None]], 1)  # e_{t-1} = D(a_{t-1})
+        valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
+        return x, valid, t[:, None].expand(valid.shape)
+
+    def trunk(self, x, pos, mask, cache=None, idx=None):
         for i, blk in enumerate(self.blocks):
-            x = blk(x, mask, cache, i, idx)
+            x = blk(x, pos, mask, cache, i, idx)
         return self.head(self.ln(x))
 
     def new_cache(self, rows, max_steps):
         d, h = self.dims["d_model"], self.dims["heads"]
         cap = 1 + max_steps * (N_PATCH + 1) + N_PATCH + 2
-        return KVCache(len(self.blocks), rows, cap, h, d // h, self.steppos.device)
+        return KVCache(len(self.blocks), rows, cap, h, d // h, self.device)
 
     @torch.no_grad()
     def step(self, cache, frames, prev, t, keep, cat, live):
         """One rollout step for a batch: feed only each row's new (kept) tokens, compacted to the
         left, attend to the cache, return the action logits (B, 4) read at e_{t-1}."""
-        x, valid = self.tokens(frames, prev, t, keep, cat)
+        x, valid, pos = self.tokens(frames, prev, t, keep & live[:, None], cat)
         valid &= live[:, None]
         k = valid.sum(1)
-        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)
-        S = int(k.max())
-        x = x.gather(1, order[:, :S, None].expand(-1, -1, x.shape[-1]))
-        idx = cache.n[:, None] + torch.arange(S, device=x.device)                # where they go
+        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :int(k.max())]
+        x, pos = x.gather(1, order[..., None].expand(-1, -1, x.shape[-1])), pos.gather(1, order)
+        idx = cache.n[:, None] + torch.arange(order.shape[1], device=x.device)  # where they go
         mask = torch.arange(int(idx.max()) + 1, device=x.device) <= idx[:, :, None]  # causal, per row
-        logits = self.trunk(x, mask, cache, idx)
+        logits = self.trunk(x, pos, mask, cache, idx)
         cache.n += k
         return logits[torch.arange(len(k)), (k - 1).clamp(min=0)]
 
@@ -778,24 +804,23 @@ class Policy(nn.Module):
         """One causal pass over whole recorded episodes (teacher forcing, PPO), each with its own
         kept-token mask. Returns per-token logits (B, L, 4) and the positions (B, L) of action
         tokens: the rows of which are the per-step action logits, in step order."""
-        seqs = []
-        for e in episodes:
-            T = len(e["actions"])
-            dev = self.steppos.device
-            acts = torch.as_tensor(e["actions"], device=dev)
-            prev = torch.cat([torch.tensor([START], device=dev), acts[:-1]])
-            x, valid = self.tokens(torch.as_tensor(e["frames"], device=dev), prev, torch.arange(T, device=dev),
-                                   torch.as_tensor(e["keep"], device=dev), torch.full((T,), e["cat"], device=dev))
-            is_act = torch.zeros_like(valid)
-            is_act[:, -1] = True
-            valid = valid.flatten()
-            seqs.append((x.flatten(0, 1)[valid], is_act.flatten()[valid]))
-        L = max(len(x) for x, _ in seqs)
-        x = torch.stack([F.pad(x, (0, 0, 0, L - len(x))) for x, _ in seqs])
-        is_act = torch.stack([F.pad(a, (0, L - len(a))) for _, a in seqs])
-        # Sequences are right-padded, so the causal mask alone hides every padding key from every
-        # real query (padding only ever follows): SDPA's fused causal kernel, no explicit mask.
-        return self.trunk(x, None), is_act
+        dev, T = self.device, [len(e["actions"]) for e in episodes]
+        acts = [torch.as_tensor(e["actions"], device=dev) for e in episodes]
+        prev = torch.cat([torch.cat([torch.tensor([START], device=dev), a[:-1]]) for a in acts])
+        cat = torch.cat([torch.full((n,), e["cat"], device=dev) for n, e in zip(T, episodes)])
+        x, valid, pos = self.tokens(torch.as_tensor(np.concatenate([e["frames"] for e in episodes]), device=dev), prev,
+                                    torch.cat([torch.arange(n, device=dev) for n in T]),
+                                    torch.as_tensor(np.concatenate([e["keep"] for e in episodes]), device=dev), cat)
+        is_act = torch.zeros_like(valid)
+        is_act[:, -1] = True
+        seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens, in order
+                zip(*(z.split(T) for z in (x, pos, is_act, valid)))]
+        # One causal pass per episode, not one padded batch: attention then costs sum_i L_i^2, not
+        # B max_i L_i^2 (3x less for uniformly spread lengths), and SDPA's fused causal kernel needs no mask.
+        logits = [self.trunk(x_[None], p_[None], None)[0] for x_, p_, _ in seqs]
+        L = max(len(z) for z in logits)
+        return (torch.stack([F.pad(z, (0, 0, 0, L - len(z))) for z in logits]),
+                torch.stack([F.pad(a_, (0, L - len(a_))) for _, _, a_ in seqs]))
 
 
 # ============================================================================ rollout
@@ -806,7 +831,7 @@ def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=N
     gen). Returns one dict per seed: actions, log-probs, rewards, success, SPL, ...; with record,
     also the frames and kept-token masks that make the one-pass recomputation exact."""
     policy.eval()
-    dev = policy.steppos.device
+    dev = policy.device
     B = min(rows, len(seeds))
     envs, cur, out = [NavEnv(max_steps) for _ in range(B)], [None] * B, [None] * len(seeds)
     todo = deque(enumerate(seeds))

@@ -321,9 +321,9 @@ def test_demonstrator_succeeds_within_the_budget():
 
 def test_demonstrator_never_peeks_at_where_the_target_is():
     """Its actions are a function of the floor plan and its own camera only: scrambling the hidden
-    truth (the goal field, where the target objects are listed) changes none of them; and in every
-    success the target was in view before the STOP."""
-    for seed in range(1_000_400, 1_000_408):
+    truth (the goal field, where the target objects are listed) changes none of them; and it calls
+    STOP only while looking at the target."""
+    for seed in range(1_000_430, 1_000_446):  # two of them end beside the target, not facing it
         ref = L.demonstrate(seed)
         env = L.NavEnv()
         env.reset(seed)
@@ -332,15 +332,13 @@ def test_demonstrator_never_peeks_at_where_the_target_is():
         env.house = L.House(env.house.rows, env.house.cols, env.house.types, env.house.doors, env.house.walls,
                             tuple(L.Obj(o.cat, o.x + 100, o.y - 100, o.hx, o.hy) if o.cat == env.category else o
                                   for o in env.house.objects))
-        demo, actions, first_seen = L.Demonstrator(env, np.random.default_rng(seed + 12345)), [], None
+        demo, actions = L.Demonstrator(env, np.random.default_rng(seed + 12345)), []
         for t in range(len(ref["actions"])):
-            if first_seen is None and any(c == env.category for c, *_ in env.seen):
-                first_seen = t
             actions.append(demo.act())
+            if actions[-1] == L.STOP:
+                assert any(c == env.category for c, *_ in env.seen)
             env.step(actions[-1])
         assert actions == ref["actions"].tolist()
-        if ref["success"]:
-            assert first_seen is not None
 
 
 def test_default_evaluation_set_covers_the_three_horizon_bins():
@@ -440,6 +438,20 @@ def test_pruned_tokens_have_no_influence_on_any_output():
     t, p = map(int, np.argwhere(ep["keep"][1:])[0])
     strips[t + 1, :, p] = 255 - strips[t + 1, :, p]                             # a kept token does count
     assert (_onepass_logp(pol, [scribbled]) - _onepass_logp(pol, [ep])).abs().max() > 1e-4
+
+
+def test_rope_scores_depend_only_on_how_many_steps_apart():
+    torch.manual_seed(0)
+    q, k = torch.randn(2, 1, 5, 2, 16).unbind(0)                              # (B, S, heads, head_dim)
+    pos_q, pos_k = torch.tensor([[0, 3, 3, 7, 40]]), torch.tensor([[1, 1, 9, 2, 300]])
+
+    def scores(pq, pk):
+        return torch.einsum("bshd,bshd->bsh", L.rope(q, pq), L.rope(k, pk))
+    plain = torch.einsum("bshd,bshd->bsh", q, k)
+    assert torch.allclose(L.rope(q, torch.zeros_like(pos_q)), q)                 # t = 0: no rotation
+    assert torch.allclose(scores(pos_q, pos_q), plain, atol=1e-5)                # same step: as without
+    assert torch.allclose(scores(pos_q + 57, pos_k + 57), scores(pos_q, pos_k), atol=1e-4)
+    assert not torch.allclose(scores(pos_q, pos_k), scores(pos_q, pos_k + 1), atol=1e-2)
 
 
 # ---------------------------------------------------------------------------- imitation
