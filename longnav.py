@@ -805,12 +805,13 @@ class Policy(nn.Module):
         kept-token mask. Returns per-token logits (B, L, 4) and the positions (B, L) of action
         tokens: the rows of which are the per-step action logits, in step order."""
         dev, T = self.device, [len(e["actions"]) for e in episodes]
-        acts = [torch.as_tensor(e["actions"], device=dev) for e in episodes]
-        prev = torch.cat([torch.cat([torch.tensor([START], device=dev), a[:-1]]) for a in acts])
-        cat = torch.cat([torch.full((n,), e["cat"], device=dev) for n, e in zip(T, episodes)])
-        x, valid, pos = self.tokens(torch.as_tensor(np.concatenate([e["frames"] for e in episodes]), device=dev), prev,
-                                    torch.cat([torch.arange(n, device=dev) for n in T]),
-                                    torch.as_tensor(np.concatenate([e["keep"] for e in episodes]), device=dev), cat)
+        frames, acts, keep = (torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
+                              for k in ("frames", "actions", "keep"))
+        t = torch.as_tensor(np.concatenate([np.arange(n) for n in T]), device=dev)
+        prev = acts.roll(1)                                                    # a_{t-1}; START at t = 0
+        prev[t == 0] = START
+        cat = torch.as_tensor(np.repeat([e["cat"] for e in episodes], T), device=dev)
+        x, valid, pos = self.tokens(frames, prev, t, keep, cat)
         is_act = torch.zeros_like(valid)
         is_act[:, -1] = True
         seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens, in order
