@@ -690,11 +690,10 @@ def prune_masks(frames, delta):
 
 class KVCache:
     """Per-layer keys and values of a batch of conversations, pre-allocated, with one length per
-    row: a step appends only its own (kept) tokens and attends to everything before (Eq. 2).
-    Stored (layers, rows, heads, capacity, head_dim): a step reads a view, not a copy."""
+    row: a step appends only its own (kept) tokens and attends to everything before (Eq. 2)."""
 
     def __init__(self, layers, rows, capacity, heads, head_dim, device):
-        self.k = torch.zeros(layers, rows, heads, capacity, head_dim, device=device)
+        self.k = torch.zeros(layers, rows, capacity, heads, head_dim, device=device)
         self.v = torch.zeros_like(self.k)
         self.n = torch.zeros(rows, dtype=torch.long, device=device)
 
@@ -724,12 +723,12 @@ class Block(nn.Module):
         B, S, d = x.shape                                          # mask: (B, S, L), None = causal
         q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.heads, d // self.heads).unbind(2)
         q, k = rope(q, pos), rope(k, pos)                          # cached keys are stored rotated
-        q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)         # (B, heads, S, hd)
         if cache is not None:
             rows = torch.arange(B, device=x.device)[:, None]
-            cache.k[layer][rows, :, idx], cache.v[layer][rows, :, idx] = k.transpose(1, 2), v.transpose(1, 2)
-            k, v = cache.k[layer][:, :, :mask.shape[-1]], cache.v[layer][:, :, :mask.shape[-1]]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=None if mask is None else mask[:, None], is_causal=mask is None)
+            cache.k[layer][rows, idx], cache.v[layer][rows, idx] = k, v
+            k, v = cache.k[layer][:, :mask.shape[-1]], cache.v[layer][:, :mask.shape[-1]]
+        y = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
+                                           attn_mask=None if mask is None else mask[:, None], is_causal=mask is None)
         x = x + self.proj(y.transpose(1, 2).reshape(B, S, d))
         return x + self.mlp(self.ln2(x))
 
@@ -789,7 +788,7 @@ class Policy(nn.Module):
     def step(self, cache, frames, prev, t, keep, cat, live):
         """One rollout step for a batch: feed only each row's new (kept) tokens, compacted to the
         left, attend to the cache, return the action logits (B, 4) read at e_{t-1}."""
-        x, valid, pos = self.tokens(frames, prev, t, keep & live[:, None], cat)
+        x, valid, pos = self.tokens(frames, prev, t, keep, cat)
         valid &= live[:, None]
         k = valid.sum(1)
         order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :int(k.max())]
