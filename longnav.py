@@ -56,7 +56,7 @@ class Config:
     demos: int = _opt(1600, "demonstrations generated on training houses", lo=1)
     sft_steps: int = _opt(500, "imitation gradient steps", lo=1)
     batch: int = _opt(8, "trajectories per imitation step", lo=1)
-    lr: float = _opt(1e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
+    lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
     sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for stop bias) or random", ("uniform", "random"))
     # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
     episodes: int = _opt(4000, "RL training episodes (the paper's budget)", lo=16)
@@ -102,7 +102,8 @@ ROOM_M, WALL_R, WALL_H, DOOR_M, CELL = 4.0, 0.05, 2.5, 1.0, 0.25
 GRID_SIZES = (3, 4, 5)          # rows and cols each drawn from these
 EXTRA_DOOR = 0.25            # chance of a door on an edge outside the spanning tree (loops)
 FAR_STARTS, FAR_QUANTILE = 0.5, 0.85  # half the episodes: the farthest category, from 85 %+ of its reach
-TRAIN_SEEDS, EVAL_SEEDS = 1_000_000, 0   # episode seeds: training from 10^6 up, evaluation from 0 up
+TRAIN_SEEDS, EVAL_SEEDS, CHECK_SEEDS = 1_000_000, 0, 500_000  # episode seeds: training from 10^6 up,
+#                                           evaluation from 0 up, the SFT instruction check from 500,000
 
 CATEGORIES = ("bed", "sofa", "tv_monitor", "plant", "chair", "toilet")  # the paper's six (HM3D)
 OBJECTS = {  # colour, footprint along x wall-parallel and depth (m), height (m); last five are distractors
@@ -122,6 +123,7 @@ ROOM_TYPES = {  # wall colour and what usually stands there: the semantic prior 
     "office": ((165, 165, 165), {"chair": .8, "tv_monitor": .4, "plant": .25, "sofa": .15, "shelf": .8}),
     "hallway": ((200, 185, 160), {"plant": .35, "shelf": .3}),
 }
+CHECK_P, CHECK_M, CHECKS = 0.5, 2.5, 2  # the demonstrator may walk up to a non-target object this near, twice
 STRAY = 0.08  # chance per room of one target-category object regardless of priors (priors help, not decide)
 WALLS, OBJS, AGENT = 1, 2, 4  # pymunk collision categories: rays query walls and objects separately
 
@@ -566,8 +568,11 @@ class Demonstrator:
     visits rooms by the room-type prior for the target first and nearest next, scans on entering
     (the paper's "panoramic scanning"), and only once its own camera shows the target does it plan a
     path, to the surface points it saw, and STOP inside the success region, looking at it (it turns
-    towards what it saw first, as a person calling STOP would). Randomness: room choice noise, scan
-    lengths and directions, occasional random turns, the stopping distance."""
+    towards what it saw first, as a person calling STOP would). Now and then it walks up to another
+    object it sees, then turns away: without such visits "close to an object" alone would predict
+    every STOP in the data, and a policy would learn to stop beside anything. Randomness: room
+    choice noise, scan lengths and directions, occasional random turns, which objects it checks,
+    the stopping distance."""
 
     def __init__(self, env, rng):
         self.env, self.rng = env, rng
@@ -576,6 +581,7 @@ class Demonstrator:
         self.visited, self.room, self.scan, self.seen_ids, self.target = set(), None, 0, set(), None
         self.scan_dir, self.stop_within = LEFT, rng.uniform(0.35, 0.85)
         self.path, self.last, self.points, self.face_turns = None, None, [], 0
+        self.checked, self.detour, self.detour_steps, self.checks = set(), None, 0, 0
 
     def act(self):
         env, rng = self.env, self.rng
@@ -584,9 +590,23 @@ class Demonstrator:
             self.seen_ids |= {i for c, x, y, i in env.seen if c == env.category}
             self.points += new
             self.target = env.grid.field_to(self.points, reach=AGENT_R)
+        near = {i for c, x, y, i in env.seen if c != env.category and math.dist((x, y), env.body.pos) < CHECK_M}
+        if self.target is None and self.detour is None and near - self.checked:
+            i = int(rng.choice(sorted(near - self.checked)))
+            self.checked |= near
+            if self.checks < CHECKS and rng.random() < CHECK_P:  # go and look at it: close, and no STOP
+                self.detour = env.grid.field_to([(x, y) for c, x, y, j in env.seen if j == i], reach=AGENT_R)
+                self.detour_steps, self.checks = 0, self.checks + 1
         if self.last == env.body.pos or (self.target is None and rng.random() < 0.04):
             self.last = None  # bumped into something (or a little noise while searching): turn
             return int(rng.choice([LEFT, RIGHT]))
+        if self.target is None and self.detour is not None:
+            self.detour_steps += 1
+            a = greedy_action(env.body, env.grid, self.detour, self.stop_within)
+            if a != STOP and self.detour_steps < 40:
+                self.last = env.body.pos if a == FORWARD else None
+                return a
+            self.detour, self.scan, self.scan_dir = None, int(rng.integers(3, 7)), int(rng.choice([LEFT, RIGHT]))
         a = self._explore() if self.target is None else greedy_action(env.body, env.grid, self.target, self.stop_within)
         if a == STOP and not any(c == env.category for c, *_ in env.seen) and self.face_turns < 12:
             self.face_turns += 1  # arrived but not looking at it: turn towards the nearest point seen
@@ -618,20 +638,23 @@ class Demonstrator:
 
 
 def demonstrate(seed, max_steps=EVAL_STEPS):
-    """Run the demonstrator on one episode; returns frames, actions, success and the episode's info."""
+    """Run the demonstrator on one episode; returns frames, actions, whether each frame shows the
+    target (the grounding label of imitation), success and the episode's info."""
     env = NavEnv(max_steps)
     obs, info = env.reset(seed)
     demo = Demonstrator(env, np.random.default_rng(seed + 12345))
-    frames, actions, done = [obs["rgb"]], [], False
+    frames, actions, sees, done = [obs["rgb"]], [], [], False
     while not done:
+        sees.append(any(c == env.category for c, *_ in env.seen))
         a = demo.act()
         obs, r, term, trunc, info = env.step(a)
         actions.append(a)
         done = term or trunc
         if not done:
             frames.append(obs["rgb"])
-    return dict(frames=np.stack(frames), actions=np.array(actions, np.int64), cat=CATEGORIES.index(env.category),
-                seed=seed, success=info["success"], spl=info["spl"], oracle=info["oracle_horizon"])
+    return dict(frames=np.stack(frames), actions=np.array(actions, np.int64), sees=np.array(sees),
+                cat=CATEGORIES.index(env.category), seed=seed, success=info["success"], spl=info["spl"],
+                oracle=info["oracle_horizon"])
 
 
 # ============================================================================ model
@@ -753,9 +776,10 @@ class Policy(nn.Module):
         self.instr = nn.Embedding(len(CATEGORIES), d_model)
         self.slot = nn.Embedding(N_PATCH + 2, d_model)
         self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
-        self.ln, self.head = nn.LayerNorm(d_model), nn.Linear(d_model, len(ACTIONS))
-        for e in (self.act, self.instr, self.slot):  # small, as in GPT: the picture must dominate
-            nn.init.normal_(e.weight, std=0.02)
+        self.ln, self.head = nn.LayerNorm(d_model), nn.Linear(d_model, len(ACTIONS) + 1)  # + "target in view"
+        # Slots start small (GPT's 0.02); the goal and previous action at unit scale: with a 0.02
+        # goal embedding the policy never learned to read it (p(STOP) was the same for any goal).
+        nn.init.normal_(self.slot.weight, std=0.02)
 
     @property
     def device(self):
@@ -797,12 +821,13 @@ class Policy(nn.Module):
         mask = torch.arange(int(idx.max()) + 1, device=x.device) <= idx[:, :, None]  # causal, per row
         logits = self.trunk(x, pos, mask, cache, idx)
         cache.n += k
-        return logits[torch.arange(len(k)), (k - 1).clamp(min=0)]
+        return logits[torch.arange(len(k)), (k - 1).clamp(min=0), :len(ACTIONS)]
 
     def forward(self, episodes):
         """One causal pass over whole recorded episodes (teacher forcing, PPO), each with its own
-        kept-token mask. Returns per-token logits (B, L, 4) and the positions (B, L) of action
-        tokens: the rows of which are the per-step action logits, in step order."""
+        kept-token mask. Returns per-token action logits (B, L, 4), the positions (B, L) of action
+        tokens (whose rows are the per-step action logits, in step order) and the grounding logit
+        (B, L): does the step's frame show the target? (imitation's auxiliary label)."""
         dev, T = self.device, [len(e["actions"]) for e in episodes]
         frames, acts, keep = (torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
                               for k in ("frames", "actions", "keep"))
@@ -819,8 +844,8 @@ class Policy(nn.Module):
         # B max_i L_i^2 (3x less for uniformly spread lengths), and SDPA's fused causal kernel needs no mask.
         logits = [self.trunk(x_[None], p_[None], None)[0] for x_, p_, _ in seqs]
         L = max(len(z) for z in logits)
-        return (torch.stack([F.pad(z, (0, 0, 0, L - len(z))) for z in logits]),
-                torch.stack([F.pad(a_, (0, L - len(a_))) for _, _, a_ in seqs]))
+        logits = torch.stack([F.pad(z, (0, 0, 0, L - len(z))) for z in logits])
+        return logits[..., :len(ACTIONS)], torch.stack([F.pad(a_, (0, L - len(a_))) for _, _, a_ in seqs]), logits[..., -1]
 
 
 # ============================================================================ rollout
@@ -925,8 +950,8 @@ def make_demos(cfg):
             z = np.load(path)
             ends = np.cumsum(z["lengths"])
             print(f"loaded {len(ends)} demonstrations from {path}")
-            return [dict(frames=f, actions=a, cat=int(c)) for f, a, c in
-                    zip(np.split(z["frames"], ends[:-1]), np.split(z["actions"], ends[:-1]), z["cats"])]
+            return [dict(frames=f, actions=a, sees=v, cat=int(c)) for f, a, v, c in
+                    zip(*(np.split(z[k], ends[:-1]) for k in ("frames", "actions", "sees")), z["cats"])]
         except Exception as e:  # a torn or foreign file: make it again
             print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
     import multiprocessing
@@ -938,10 +963,11 @@ def make_demos(cfg):
     lengths = np.array([len(d["actions"]) for d in demos])
     save_atomic(path, lambda f: np.savez(f, frames=np.concatenate([d["frames"] for d in demos]), lengths=lengths,
                                          actions=np.concatenate([d["actions"] for d in demos]),
+                                         sees=np.concatenate([d["sees"] for d in demos]),
                                          cats=np.array([d["cat"] for d in demos])))
     print(f"demonstrator: {100 * np.mean([d['success'] for d in demos]):.1f} % success, "
           f"{lengths.mean():.0f} steps on average; cached in {path}")
-    return [dict(frames=d["frames"], actions=d["actions"], cat=d["cat"]) for d in demos]
+    return [dict(frames=d["frames"], actions=d["actions"], sees=d["sees"], cat=d["cat"]) for d in demos]
 
 
 class LengthSampler:
@@ -960,9 +986,32 @@ class LengthSampler:
         return np.array([b[self.rng.integers(len(b))] for b in (self.bins[i] for i in self.rng.integers(len(self.bins), size=k))])
 
 
+# Not in the paper: imitation also predicts, at each action token, whether the frame shows the
+# target. The paper's VLM knows what a toilet looks like before it sees a house; our policy starts
+# from nothing, and without this label it learned "stop close to anything" instead of reading its goal.
+GROUND_W = 3.0
+
+
 def il_loss(logits, targets, is_act):
     """Eq. (10): negative log-likelihood of the demonstrated actions, only at action tokens."""
     return F.cross_entropy(logits[is_act], targets[is_act])
+
+
+@torch.no_grad()
+def instruction_check(policy, cfg, n=30):
+    """Does the policy read its instruction? On n demonstrations in houses used neither for training
+    nor for evaluation: the mean p(STOP) at the demonstrator's STOP steps with the right goal, and
+    with each of the five wrong ones. A grounded policy seldom stops beside an object it was not
+    asked for; one that learned "stop close to something" scores both alike."""
+    demos = [demonstrate(CHECK_SEEDS + i) for i in range(n)]
+    for d in demos:
+        d["keep"] = prune_masks(d["frames"], cfg.delta)
+    stop = torch.as_tensor(np.concatenate([d["actions"] for d in demos]) == STOP, device=policy.device)
+    p = []
+    for shift in range(len(CATEGORIES)):
+        logits, is_act, _ = policy([dict(d, cat=(d["cat"] + shift) % len(CATEGORIES)) for d in demos])
+        p.append(float(F.softmax(logits[is_act], -1)[stop, STOP].mean()))
+    return dict(right=p[0], wrong=float(np.mean(p[1:])))
 
 
 # ============================================================================ HAPO
@@ -1168,10 +1217,11 @@ def stage_sft(cfg, device):
         for step in range(1, cfg.sft_steps + 1):
             policy.train()
             batch = [demos[i] for i in sampler(cfg.batch)]
-            logits, is_act = policy(batch)
+            logits, is_act, seen = policy(batch)
             targets = torch.zeros(is_act.shape, dtype=torch.long, device=device)
             targets[is_act] = torch.as_tensor(np.concatenate([d["actions"] for d in batch]), device=device)
-            loss = il_loss(logits, targets, is_act)
+            sees = torch.as_tensor(np.concatenate([d["sees"] for d in batch]), dtype=torch.float32, device=device)
+            loss = il_loss(logits, targets, is_act) + GROUND_W * F.binary_cross_entropy_with_logits(seen[is_act], sees)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
@@ -1186,10 +1236,13 @@ def stage_sft(cfg, device):
         sys.exit(f"\ninterrupted at step {step}: checkpoint saved to {ck_path}")
     save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
     trained = evaluate(policy, cfg, "sft")
+    check = instruction_check(policy, cfg, min(30, cfg.demos))
     print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + cfg.eval_episodes - 1}), SR / SPL in %:")
     table([("No Training", untrained), (f"SFT ({cfg.sampling})", trained)])
+    print(f"instruction check: p(STOP) at the demonstrator's stops {check['right']:.3f} with the right goal, "
+          f"{check['wrong']:.3f} with a wrong one (a grounded policy: far lower)")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
-    return finish("sft", dict(untrained=untrained, trained=trained, loss_first=losses[0], loss_last=float(np.mean(losses[-20:])),
+    return finish("sft", dict(untrained=untrained, trained=trained, instruction=check, loss_first=losses[0], loss_last=float(np.mean(losses[-20:])),
                               seconds=round(time.time() - t0, 1)), metrics)
 
 
@@ -1229,7 +1282,7 @@ def stage_rl(cfg, device):
                 ve["t<200"] += err[t < 200].tolist()
                 ve["t>=200"] += err[t >= 200].tolist()
             with torch.no_grad():
-                ref_logits, is_act = ref(trajs)
+                ref_logits, is_act, _ = ref(trajs)
                 ref_logp = F.log_softmax(ref_logits[is_act], -1)
             lens = [len(tr["actions"]) for tr in trajs]
             offs = np.r_[0, np.cumsum(lens)]
@@ -1238,7 +1291,7 @@ def stage_rl(cfg, device):
             for _ in range(cfg.ppo_epochs):
                 for mb in np.array_split(rng.permutation(len(trajs)), 4):   # 4 minibatches of 4
                     batch = [trajs[i] for i in mb]
-                    logits, is_act = policy(batch)
+                    logits, is_act, _ = policy(batch)
                     loss, s = ppo_loss(logits[is_act], steps([b["actions"] for b in batch], torch.long),
                                        steps([b["logp"] for b in batch]), steps([A[i] for i in mb]),
                                        torch.cat([ref_logp[offs[i]:offs[i + 1]] for i in mb]),

@@ -341,6 +341,52 @@ def test_demonstrator_never_peeks_at_where_the_target_is():
         assert actions == ref["actions"].tolist()
 
 
+def _close_visits(seeds):
+    """Non-target objects the demonstrator came within 1 m of (box surface) while looking at them."""
+    n = 0
+    for seed in seeds:
+        env, close = L.NavEnv(), set()
+        env.reset(seed)
+        demo = L.Demonstrator(env, np.random.default_rng(seed + 12345))
+        while not env.done:
+            a = demo.act()
+            x, y = env.body.pos
+            for c, _, _, i in env.seen:
+                o = env.house.objects[i]
+                if c != env.category and math.hypot(max(abs(x - o.x) - o.hx, 0), max(abs(y - o.y) - o.hy, 0)) < 1.0:
+                    close.add((seed, i))
+            env.step(a)
+        n += len(close)
+    return n
+
+
+def test_demonstrator_walks_up_to_other_objects_without_stopping(monkeypatch):
+    """Close looks at non-target objects (which never end in STOP: the test above) are what make
+    the instruction necessary to imitate STOP; the checking behaviour doubles them."""
+    seeds = range(1_000_700, 1_000_712)
+    checked = _close_visits(seeds)
+    monkeypatch.setattr(L, "CHECK_P", 0.0)
+    assert checked >= 1.8 * _close_visits(seeds) > 0
+
+
+def test_grounding_label_is_the_target_colour_in_the_frame():
+    """A demonstration's `sees` flags the frames whose pixels show the target's colour (at any
+    distance shading: a scalar multiple of it), computed here from the pixels alone."""
+    agree, n = 0, 0
+    for seed in range(1_000_800, 1_000_830):
+        d = L.demonstrate(seed)
+        cat = L.CATEGORIES[d["cat"]]
+        if cat in ("tv_monitor", "toilet"):  # greys: walls of the same hue exist
+            continue
+        c = np.array(L.OBJECTS[cat][0], float)
+        px = d["frames"].reshape(len(d["frames"]), -1, 3).astype(float)
+        s = (px @ c) / (c @ c)                                      # best shading factor per pixel
+        fits = (np.abs(px - s[..., None] * c).max(-1) <= 1.0) & (s > 0.05)
+        agree += int((fits.any(1) == d["sees"]).sum())
+        n += len(d["frames"])
+    assert n > 1000 and agree / n >= 0.995, agree / n
+
+
 def test_default_evaluation_set_covers_the_three_horizon_bins():
     bins = [L.horizon_bin(L.episode(s)[5]) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 200)]
     share = {b: bins.count(b) / len(bins) for b in ("<50", "50-200", ">200")}
@@ -375,7 +421,7 @@ def _walker(seed=0, stop=-3.0):
 
 def _onepass_logp(pol, eps):
     with torch.no_grad():
-        logits, is_act = pol(eps)
+        logits, is_act, _ = pol(eps)
     acts = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
     return torch.log_softmax(logits[is_act], -1).gather(1, acts[:, None])[:, 0]
 
@@ -458,7 +504,7 @@ def test_rope_scores_depend_only_on_how_many_steps_apart():
 def test_il_loss_counts_only_action_positions():
     pol = _walker(2)
     eps = L.rollout(pol, [1_000_700, 1_000_701], 20, 0.995, torch.Generator().manual_seed(0), record=True)
-    logits, is_act = pol(eps)
+    logits, is_act, _ = pol(eps)
     targets = torch.zeros(is_act.shape, dtype=torch.long)
     targets[is_act] = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
     base = L.il_loss(logits, targets, is_act)
@@ -469,6 +515,33 @@ def test_il_loss_counts_only_action_positions():
     assert L.il_loss(logits, other, is_act).item() != pytest.approx(base.item())
     ref = -torch.log_softmax(logits[is_act], -1).gather(1, targets[is_act][:, None]).mean()
     assert base.item() == pytest.approx(ref.item(), rel=1e-6)
+
+
+def test_instruction_check_measures_p_stop_under_right_and_wrong_goals():
+    """With the blocks silenced (zero output projections), the action token's logits are
+    head(LN(D(a_{t-1}) + goal + slot)) by hand: a goal-dependent STOP bias is what the check reads."""
+    torch.manual_seed(0)
+    pol = L.Policy()
+    with torch.no_grad():
+        for blk in pol.blocks:
+            for lin in (blk.proj, blk.mlp[2]):
+                lin.weight.zero_(), lin.bias.zero_()
+        pol.instr.weight.copy_(torch.randn(len(L.CATEGORIES), 64) * 3)
+    cfg = L.Config(delta=1.0)
+    got = L.instruction_check(pol, cfg, n=4)
+    demos = [L.demonstrate(L.CHECK_SEEDS + i) for i in range(4)]
+    p = []
+    with torch.no_grad():
+        for shift in range(6):
+            ps = []
+            for d in demos:
+                t = np.flatnonzero(d["actions"] == L.STOP)
+                prev = np.where(t > 0, d["actions"][t - 1], L.START)
+                x = pol.act.weight[prev] + pol.instr.weight[(d["cat"] + shift) % 6] + pol.slot.weight[L.SLOT_ACT]
+                ps += torch.softmax(pol.head(pol.ln(x))[:, :4], -1)[:, L.STOP].tolist()
+            p.append(np.mean(ps))
+    assert got["right"] == pytest.approx(p[0], rel=1e-4) and got["wrong"] == pytest.approx(np.mean(p[1:]), rel=1e-4)
+    assert abs(got["right"] - got["wrong"]) > 1e-3  # the goal does change it here
 
 
 def test_length_balanced_sampler_flattens_the_length_histogram():
