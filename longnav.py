@@ -53,7 +53,7 @@ class Config:
     delta: float = _opt(0.995, "pruning threshold: a visual token is kept if max cosine < delta (1 keeps all)", lo=0.0, hi=1.0)
     eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)", lo=1)
     # imitation warm-up (Section IV-C, appendix "SFT")
-    demos: int = _opt(1600, "demonstrations generated on training houses", lo=1)
+    demos: int = _opt(1000, "demonstrations generated on training houses", lo=1)
     sft_steps: int = _opt(500, "imitation gradient steps", lo=1)
     batch: int = _opt(8, "trajectories per imitation step", lo=1)
     lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
