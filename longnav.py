@@ -528,6 +528,11 @@ class NavEnv:
         self.rgb, self.seen = render(self.body, self.house)
         return {"rgb": self.rgb, "instruction": CATEGORIES.index(self.category)}
 
+    @property
+    def sees_target(self):
+        """Does the current frame show an object of the target category? (the grounding label)"""
+        return any(c == self.category for c, *_ in self.seen)
+
     def _info(self):
         spl = self.success * self.l / max(self.path, self.l)
         return {"distance": self.d, "success": self.success, "spl": spl,
@@ -608,7 +613,7 @@ class Demonstrator:
                 return a
             self.detour, self.scan, self.scan_dir = None, int(rng.integers(3, 7)), int(rng.choice([LEFT, RIGHT]))
         a = self._explore() if self.target is None else greedy_action(env.body, env.grid, self.target, self.stop_within)
-        if a == STOP and not any(c == env.category for c, *_ in env.seen) and self.face_turns < 12:
+        if a == STOP and not env.sees_target and self.face_turns < 12:
             self.face_turns += 1  # arrived but not looking at it: turn towards the nearest point seen
             x, y = env.body.pos
             px, py = min(self.points, key=lambda p: math.dist(p, (x, y)))
@@ -645,7 +650,7 @@ def demonstrate(seed, max_steps=EVAL_STEPS):
     demo = Demonstrator(env, np.random.default_rng(seed + 12345))
     frames, actions, sees, done = [obs["rgb"]], [], [], False
     while not done:
-        sees.append(any(c == env.category for c, *_ in env.seen))
+        sees.append(env.sees_target)
         a = demo.act()
         obs, r, term, trunc, info = env.step(a)
         actions.append(a)
@@ -937,6 +942,9 @@ def table(rows):
 
 
 # ============================================================================ imitation
+DEMO_ARRAYS = ("frames", "actions", "sees")  # per-step arrays of a demonstration, as cached
+
+
 def make_demos(cfg):
     """Demonstrations on training houses, generated once (two processes) and cached in the run
     folder under a key of everything they depend on."""
@@ -950,8 +958,8 @@ def make_demos(cfg):
             z = np.load(path)
             ends = np.cumsum(z["lengths"])
             print(f"loaded {len(ends)} demonstrations from {path}")
-            return [dict(frames=f, actions=a, sees=v, cat=int(c)) for f, a, v, c in
-                    zip(*(np.split(z[k], ends[:-1]) for k in ("frames", "actions", "sees")), z["cats"])]
+            return [dict(zip(DEMO_ARRAYS, arrays), cat=int(c)) for *arrays, c in
+                    zip(*(np.split(z[k], ends[:-1]) for k in DEMO_ARRAYS), z["cats"])]
         except Exception as e:  # a torn or foreign file: make it again
             print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
     import multiprocessing
@@ -961,13 +969,11 @@ def make_demos(cfg):
             demos.append(d)
             progress.update(len(demos), success=100 * np.mean([x["success"] for x in demos]))
     lengths = np.array([len(d["actions"]) for d in demos])
-    save_atomic(path, lambda f: np.savez(f, frames=np.concatenate([d["frames"] for d in demos]), lengths=lengths,
-                                         actions=np.concatenate([d["actions"] for d in demos]),
-                                         sees=np.concatenate([d["sees"] for d in demos]),
-                                         cats=np.array([d["cat"] for d in demos])))
+    save_atomic(path, lambda f: np.savez(f, lengths=lengths, cats=np.array([d["cat"] for d in demos]),
+                                         **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}))
     print(f"demonstrator: {100 * np.mean([d['success'] for d in demos]):.1f} % success, "
           f"{lengths.mean():.0f} steps on average; cached in {path}")
-    return [dict(frames=d["frames"], actions=d["actions"], sees=d["sees"], cat=d["cat"]) for d in demos]
+    return [dict({k: d[k] for k in DEMO_ARRAYS}, cat=d["cat"]) for d in demos]
 
 
 class LengthSampler:
