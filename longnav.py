@@ -82,6 +82,8 @@ def parse_args(argv=None):
     cfg = Config(**vars(p.parse_args(argv)))
     for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
         v, lo, hi = getattr(cfg, f.name), f.metadata["lo"], f.metadata["hi"]
+        if isinstance(v, float) and not math.isfinite(v):
+            p.error(f"--{f.name.replace('_', '-')} {v} must be a finite number")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             p.error(f"--{f.name.replace('_', '-')} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
     if cfg.d_model % cfg.heads:
@@ -643,21 +645,23 @@ class Demonstrator:
 
 
 def demonstrate(seed, max_steps=EVAL_STEPS):
-    """Run the demonstrator on one episode; returns frames, actions, whether each frame shows the
-    target (the grounding label of imitation), success and the episode's info."""
+    """Run the demonstrator on one episode; returns the frames it acted on, its actions, whether each
+    frame shows the target (the grounding label of imitation), the positions it walked through
+    (for pictures), success and the episode's info."""
     env = NavEnv(max_steps)
     obs, info = env.reset(seed)
     demo = Demonstrator(env, np.random.default_rng(seed + 12345))
-    frames, actions, sees, done = [obs["rgb"]], [], [], False
+    frames, actions, sees, path, done = [obs["rgb"]], [], [], [env.body.pos], False
     while not done:
         sees.append(env.sees_target)
         a = demo.act()
         obs, r, term, trunc, info = env.step(a)
         actions.append(a)
+        path.append(env.body.pos)
         done = term or trunc
         if not done:
             frames.append(obs["rgb"])
-    return dict(frames=np.stack(frames), actions=np.array(actions, np.int64), sees=np.array(sees),
+    return dict(frames=np.stack(frames), actions=np.array(actions, np.int64), sees=np.array(sees), path=path,
                 cat=CATEGORIES.index(env.category), seed=seed, success=info["success"], spl=info["spl"],
                 oracle=info["oracle_horizon"])
 
@@ -887,7 +891,7 @@ def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=N
         fr = torch.from_numpy(frames).to(dev)
         keep = pruner(prune_features(fr), live)
         logp = F.log_softmax(policy.step(cache, fr, prev, t, keep, cat, live).float(), -1).cpu()
-        a = torch.multinomial(logp.exp(), 1, generator=gen)[:, 0]
+        a = torch.multinomial(logp.exp(), 1, generator=gen)[:, 0]                   # Eq. (8)
         for r, c in enumerate(cur):
             if c is None:
                 continue
@@ -1116,7 +1120,7 @@ def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_rat
     logp_all = F.log_softmax(logits, -1)
     logp = logp_all.gather(1, actions[:, None])[:, 0]
     ratio = torch.exp(torch.clamp(logp - logp_old, -20, 20))
-    l1, l2 = -adv * ratio, -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)
+    l1, l2 = -adv * ratio, -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)  # Eq. (11)
     clipped = l2 > l1
     pg = torch.maximum(l1, l2)
     pg = torch.where(adv < 0, torch.minimum(pg, -DUAL_CLIP * adv), pg)               # dual clip
@@ -1129,7 +1133,7 @@ def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_rat
         chosen[cand[torch.randperm(len(cand), generator=gen)[:k]]] = True
     pg = pg * (~chosen)                                                               # ClipCov
     kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                            # full KL
-    loss = (weight * (pg + KL_BETA * kl)).sum()
+    loss = (weight * (pg + KL_BETA * kl)).sum()                                   # Eq. (11)
     p = logp_all.detach()
     stats = dict(kl=kl.detach().mean().item(), clip_frac=clipped.float().mean().item(),
                  cov_frac=chosen.float().mean().item(), entropy=-(p.exp() * p).sum(-1).mean().item())
@@ -1282,11 +1286,10 @@ def stage_rl(cfg, device):
                 buffer.append((tr["rewards"], tr["seed"]))
             A, G, V = hapo_advantages([b[0] for b in buffer], [b[1] for b in buffer], len(trajs), cfg.kernel,
                                       cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch")
-            for g, v in zip(G, V):
-                err, t = np.abs(g - v), np.arange(len(g))
-                ve["all"] += err.tolist()
-                ve["t<200"] += err[t < 200].tolist()
-                ve["t>=200"] += err[t >= 200].tolist()
+            err, t = np.abs(np.concatenate(G) - np.concatenate(V)), np.concatenate([np.arange(len(g)) for g in G])
+            ve_u = {"all": err, "t<200": err[t < 200], "t>=200": err[t >= 200]}   # the paper's VE
+            for k in ve:
+                ve[k] += ve_u[k].tolist()
             with torch.no_grad():
                 ref_logits, is_act, _ = ref(trajs)
                 ref_logp = F.log_softmax(ref_logits[is_act], -1)
@@ -1309,7 +1312,7 @@ def stage_rl(cfg, device):
                     stats.append(dict(loss=loss.item(), **s))
             rec = dict(update=u, episodes=u * ROLLOUT_BATCH, sr=100 * float(np.mean([t["success"] for t in trajs])),
                        ret=float(np.mean([t["rewards"].sum() for t in trajs])), steps=float(np.mean(lens)),
-                       ve=float(np.mean(np.concatenate([np.abs(g - v) for g, v in zip(G, V)]))),
+                       **{"ve" + ("" if k == "all" else "_" + k): float(e.mean()) if len(e) else None for k, e in ve_u.items()},
                        **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
             log_metrics(metrics, rec)
             progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"], ent=rec["entropy"])
@@ -1371,30 +1374,22 @@ def draw_map(house, path, cat, px=20):
 
 
 def stage_show(cfg, device):
-    env = NavEnv()
-    obs, info = env.reset(cfg.seed)
-    demo = Demonstrator(env, np.random.default_rng(cfg.seed + 12345))
-    path, frames, done = [env.body.pos], [obs["rgb"]], False
-    while not done:
-        obs, r, term, trunc, info = env.step(demo.act())
-        path.append(env.body.pos)
-        frames.append(obs["rgb"])
-        done = term or trunc
+    d = demonstrate(cfg.seed)
+    h, _, category, *_ = episode(cfg.seed)
+    frames, steps = d["frames"], len(d["actions"])
     pick = np.linspace(0, len(frames) - 1, min(16, len(frames))).round().astype(int)
     tiles = [np.pad(frames[i].repeat(3, 0).repeat(3, 1), ((2, 2), (2, 2), (0, 0)), constant_values=255) for i in pick]
     tiles += [np.full_like(tiles[0], 255)] * (-len(tiles) % 4)
     strip = np.concatenate([np.concatenate(tiles[k:k + 4], 1) for k in range(0, len(tiles), 4)], 0)
-    os.makedirs(cfg.out, exist_ok=True)
     map_path, view_path = os.path.join(cfg.out, f"show-{cfg.seed}-map.png"), os.path.join(cfg.out, f"show-{cfg.seed}-views.png")
-    write_png(map_path, draw_map(env.house, path, env.category))
+    write_png(map_path, draw_map(h, d["path"], category))
     write_png(view_path, strip)
-    h = env.house
-    print(f"episode {cfg.seed}: find a {env.category} in a {h.rows}x{h.cols} house ({', '.join(h.types)})")
-    print(f"demonstrator: {'success' if info['success'] else 'failure'} in {info['steps']} steps, SPL {info['spl']:.2f}, "
-          f"oracle horizon {info['oracle_horizon']} ({horizon_bin(info['oracle_horizon'])})")
+    print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house ({', '.join(h.types)})")
+    print(f"demonstrator: {'success' if d['success'] else 'failure'} in {steps} steps, SPL {d['spl']:.2f}, "
+          f"oracle horizon {d['oracle']} ({horizon_bin(d['oracle'])})")
     print(f"top-down map:  {map_path}\nagent's views: {view_path} ({len(pick)} of {len(frames)} frames, left to right, top to bottom)")
-    return finish("show", dict(seed=cfg.seed, category=env.category, success=info["success"], steps=info["steps"],
-                               spl=info["spl"], oracle_horizon=info["oracle_horizon"], map=map_path, views=view_path))
+    return finish("show", dict(seed=cfg.seed, category=category, success=d["success"], steps=steps,
+                               spl=d["spl"], oracle_horizon=d["oracle"], map=map_path, views=view_path))
 
 
 def stage_bench(cfg, device):
@@ -1422,17 +1417,18 @@ def stage_bench(cfg, device):
     frames = np.stack(frames)
     turns = (50, 100, 200, 400)
 
-    def cached_ms(delta):
-        cache, pruner = policy.new_cache(1, 401), Pruner(1, delta, 401, device)
-        live, ms = torch.ones(1, dtype=torch.bool, device=device), []
-        for t in range(401):
-            fr = torch.from_numpy(frames[t:t + 1]).to(device)
-            s = time.perf_counter()
-            keep = pruner(prune_features(fr), live)
-            policy.step(cache, fr, torch.tensor([FORWARD if t else START], device=device), torch.tensor([t], device=device),
-                        keep, torch.zeros(1, dtype=torch.long, device=device), live)
-            ms.append(1e3 * (time.perf_counter() - s))
-        return {str(k): float(np.median(ms[k - 5:k + 1])) for k in turns}
+    def cached_ms(delta, repeats=3):  # median of the 10 steps up to each turn count, over 3 rollouts
+        live, ms = torch.ones(1, dtype=torch.bool, device=device), np.zeros((repeats, 401))
+        for r in range(repeats):
+            cache, pruner = policy.new_cache(1, 401), Pruner(1, delta, 401, device)
+            for t in range(401):
+                fr = torch.from_numpy(frames[t:t + 1]).to(device)
+                s = time.perf_counter()
+                keep = pruner(prune_features(fr), live)
+                policy.step(cache, fr, torch.tensor([FORWARD if t else START], device=device), torch.tensor([t], device=device),
+                            keep, torch.zeros(1, dtype=torch.long, device=device), live)
+                ms[r, t] = 1e3 * (time.perf_counter() - s)
+        return {str(k): float(np.median(ms[:, k - 9:k + 1])) for k in turns}
 
     kv = cached_ms(cfg.delta)
     nocache = {}
@@ -1471,6 +1467,12 @@ def _interrupt(signum, frame):
 def main(argv=None):
     cfg = parse_args(argv)
     device = pick_device(cfg.device)
+    try:  # an unusable run folder is one clear line now, not a traceback at the first write
+        os.makedirs(cfg.out, exist_ok=True)
+        open(os.path.join(cfg.out, ".write-test"), "w").close()
+        os.remove(os.path.join(cfg.out, ".write-test"))
+    except OSError as e:
+        sys.exit(f"error: cannot write to the run folder --out {cfg.out} ({e.strerror})")
     if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (see the stages)
         signal.signal(signal.SIGINT, _interrupt)
         signal.signal(signal.SIGTERM, _interrupt)

@@ -4,6 +4,7 @@ here from their definitions in shared/REFERENCE.md), never against the function 
 import json
 import math
 import os
+import struct
 
 import numpy as np
 import pymunk
@@ -825,7 +826,7 @@ def test_tiny_rl_run(sft_run):
     assert os.path.exists(os.path.join(out, "rl-timestep-s30.pt"))
     with open(os.path.join(out, "rl-timestep-s30.jsonl")) as f:
         lines = [json.loads(x) for x in f]
-    assert lines[0]["update"] == 1 and {"sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve"} <= set(lines[0])
+    assert lines[0]["update"] == 1 and {"sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200"} <= set(lines[0])
     assert lines[-1]["stage"] == "rl"
 
 
@@ -840,11 +841,39 @@ def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
 @pytest.mark.parametrize("argv, message", [
     (["--stage", "fly"], "invalid choice"), (["--delta", "1.5"], "out of range"), (["--no-such-flag"], "unrecognized"),
     (["--sigma", "0"], "out of range"), (["--kernel", "gaussian"], "invalid choice"), (["--heads", "5"], "divisible"),
+    (["--sigma", "nan"], "finite"), (["--lr", "inf"], "finite"),
 ])
 def test_bad_options_give_a_clear_error(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         L.parse_args(argv)
     assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_an_unwritable_run_folder_is_one_clear_line(tmp_path):
+    (tmp_path / "file").write_text("a file, not a folder")
+    with pytest.raises(SystemExit, match="cannot write to the run folder"):
+        L.main(["--stage", "show", "--out", str(tmp_path / "file" / "runs")])
+
+
+def _read_png(path):
+    import zlib
+    data = open(path, "rb").read()
+    w, h = struct.unpack(">II", data[16:24])
+    raw = zlib.decompress(data[data.index(b"IDAT") + 4:data.index(b"IEND") - 8])
+    return np.frombuffer(raw, np.uint8).reshape(h, 1 + 3 * w)[:, 1:].reshape(h, w, 3)
+
+
+def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
+    s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path)])
+    house, *_ , start, _ = L.episode(3)
+    m, v = _read_png(s["map"]), _read_png(s["views"])
+    W, H = house.size
+    assert m.shape == (H * 20, W * 20, 3)                                    # 20 px per metre
+    x, y = start[0] * 20, (H - start[1]) * 20                                # y up
+    assert np.all(m[int(y), int(x)] == 0)                                    # the start: a black disc
+    tiles = min(16, s["steps"])
+    assert v.shape == (-(-tiles // 4) * (L.IMG_H * 3 + 4), 4 * (L.IMG_W * 3 + 4), 3)
+    assert s["success"] and s["steps"] > 0
 
 
 def test_png_writer_round_trips():
