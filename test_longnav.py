@@ -5,6 +5,7 @@ import json
 import math
 import os
 import struct
+import zlib
 
 import numpy as np
 import pymunk
@@ -856,17 +857,19 @@ def test_an_unwritable_run_folder_is_one_clear_line(tmp_path):
 
 
 def _read_png(path):
-    import zlib
+    """Decode an 8-bit RGB PNG whose rows all use filter 0 (what write_png writes): its signature,
+    each row's filter byte and its pixels."""
     data = open(path, "rb").read()
     w, h = struct.unpack(">II", data[16:24])
     raw = zlib.decompress(data[data.index(b"IDAT") + 4:data.index(b"IEND") - 8])
-    return np.frombuffer(raw, np.uint8).reshape(h, 1 + 3 * w)[:, 1:].reshape(h, w, 3)
+    rows = np.frombuffer(raw, np.uint8).reshape(h, 1 + 3 * w)
+    return data[:8], rows[:, 0], rows[:, 1:].reshape(h, w, 3)
 
 
 def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
     s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path)])
     house, *_ , start, _ = L.episode(3)
-    m, v = _read_png(s["map"]), _read_png(s["views"])
+    m, v = _read_png(s["map"])[2], _read_png(s["views"])[2]
     W, H = house.size
     assert m.shape == (H * 20, W * 20, 3)                                    # 20 px per metre
     x, y = start[0] * 20, (H - start[1]) * 20                                # y up
@@ -877,15 +880,12 @@ def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
 
 
 def test_png_writer_round_trips():
-    import zlib
     img = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
     path = os.path.join(os.path.dirname(__file__), ".test.png")
     try:
         L.write_png(path, img)
-        data = open(path, "rb").read()
+        signature, filters, pixels = _read_png(path)
     finally:
         os.remove(path)
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    raw = zlib.decompress(data[data.index(b"IDAT") + 4:data.index(b"IEND") - 8])
-    rows = np.frombuffer(raw, np.uint8).reshape(7, 1 + 5 * 3)
-    assert np.all(rows[:, 0] == 0) and np.array_equal(rows[:, 1:].reshape(7, 5, 3), img)
+    assert signature == b"\x89PNG\r\n\x1a\n"
+    assert np.all(filters == 0) and np.array_equal(pixels, img)
