@@ -38,6 +38,7 @@ import torch.nn.functional as F
 
 # ============================================================================ config
 STAGES = ("show", "bench", "sft", "rl")
+KERNELS = ("constant", "trajectory", "timestep")
 
 
 def _opt(default, help, choices=None, lo=None, hi=None):
@@ -54,13 +55,13 @@ class Config:
     eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)", lo=1)
     # imitation warm-up (Section IV-C, appendix "SFT")
     demos: int = _opt(1000, "demonstrations generated on training houses", lo=1)
-    sft_steps: int = _opt(500, "imitation gradient steps", lo=1)
-    batch: int = _opt(8, "trajectories per imitation step", lo=1)
+    sft_steps: int = _opt(1200, "imitation gradient steps", lo=1)
+    batch: int = _opt(4, "trajectories per imitation step (imitation is compute-bound: small batches, many steps)", lo=1)
     lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
     sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for stop bias) or random", ("uniform", "random"))
     # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
     episodes: int = _opt(4000, "RL training episodes (the paper's budget)", lo=16)
-    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group) or timestep", ("constant", "trajectory", "timestep"))
+    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group) or timestep", KERNELS)
     sigma: float = _opt(30.0, "bandwidth of the timestep kernel, in steps (Eq. 9)", lo=1e-3)
     gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
     group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group)", lo=1, hi=16)
@@ -799,7 +800,7 @@ class Policy(nn.Module):
         t = 0 only), P visual tokens (valid where kept; only those are encoded), previous action]."""
         N, s = frames.shape[0], self.slot.weight
         pix = frames.view(N, IMG_H // 4, 4, N_PATCH, PATCH_W // 4, 4, 3).permute(0, 3, 1, 4, 2, 5, 6)[keep]
-        pix = pix.flatten(3).float().div(255).sub(0.5)                      # (kept, H/4, W/4P, 4 * 4 * 3)
+        pix = pix.flatten(3).float().div_(255).sub_(0.5)                    # (kept, H/4, W/4P, 4 * 4 * 3)
         vis = torch.zeros(N, N_PATCH, s.shape[1], device=s.device)
         vis[keep] = self.patch(F.gelu(self.pix(pix)).flatten(1))                   # x_t = E(v_t), Eq. (5)
         x = torch.cat([(self.instr(cat) + s[SLOT_INSTR])[:, None], vis + s[:N_PATCH],
@@ -1102,6 +1103,12 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     return A, G[len(G) - n_new:], V
 
 
+def value_error(G, V):
+    """The paper's VE (Tab. Horizon): |G - V| at every step, overall and split at t = 200."""
+    err, t = np.abs(np.concatenate(G) - np.concatenate(V)), np.concatenate([np.arange(len(g)) for g in G])
+    return {"all": err, "t<200": err[t < 200], "t>=200": err[t >= 200]}
+
+
 # ============================================================================ PPO
 CLIP_LOW, CLIP_HIGH, DUAL_CLIP, KL_BETA = 0.2, 0.28, 3.0, 1e-3       # appendix "RL implementation"
 COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
@@ -1268,7 +1275,7 @@ def stage_rl(cfg, device):
     t0 = time.time()
     before = evaluate(policy, cfg, "sft")
     rng, gen = np.random.default_rng(cfg.seed + 1), torch.Generator().manual_seed(cfg.seed + 1)
-    buffer, ve = deque(maxlen=BUFFER), {"all": [], "t<200": [], "t>=200": []}
+    buffer, ve = deque(maxlen=BUFFER), {k: {b: [0.0, 0] for b in ("all", "t<200", "t>=200")} for k in KERNELS}
     updates, evals = cfg.episodes // ROLLOUT_BATCH, []
     progress, u = Progress(updates, "rl", "updates"), 0
 
@@ -1284,12 +1291,13 @@ def stage_rl(cfg, device):
                 if cfg.reward == "sparse":  # the paper's REINFORCE++ row: 1/0 outcome reward
                     tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
                 buffer.append((tr["rewards"], tr["seed"]))
-            A, G, V = hapo_advantages([b[0] for b in buffer], [b[1] for b in buffer], len(trajs), cfg.kernel,
-                                      cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch")
-            err, t = np.abs(np.concatenate(G) - np.concatenate(V)), np.concatenate([np.arange(len(g)) for g in G])
-            ve_u = {"all": err, "t<200": err[t < 200], "t>=200": err[t >= 200]}   # the paper's VE
-            for k in ve:
-                ve[k] += ve_u[k].tolist()
+            rewards, groups = [b[0] for b in buffer], [b[1] for b in buffer]
+            A, _, _ = hapo_advantages(rewards, groups, len(trajs), cfg.kernel, cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch")
+            ve_u = {}  # every kernel's baseline on this same buffer: VE compared without run-to-run noise
+            for k in KERNELS:
+                ve_u[k] = value_error(*hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, norm="none")[1:])
+                for b, e in ve_u[k].items():                              # running sums and counts
+                    ve[k][b][0], ve[k][b][1] = ve[k][b][0] + e.sum(), ve[k][b][1] + len(e)
             with torch.no_grad():
                 ref_logits, is_act, _ = ref(trajs)
                 ref_logp = F.log_softmax(ref_logits[is_act], -1)
@@ -1312,7 +1320,8 @@ def stage_rl(cfg, device):
                     stats.append(dict(loss=loss.item(), **s))
             rec = dict(update=u, episodes=u * ROLLOUT_BATCH, sr=100 * float(np.mean([t["success"] for t in trajs])),
                        ret=float(np.mean([t["rewards"].sum() for t in trajs])), steps=float(np.mean(lens)),
-                       **{"ve" + ("" if k == "all" else "_" + k): float(e.mean()) if len(e) else None for k, e in ve_u.items()},
+                       **{"ve" + ("" if b == "all" else "_" + b): float(e.mean()) if len(e) else None for b, e in ve_u[cfg.kernel].items()},
+                       ve_by_kernel={k: {b: float(e.mean()) if len(e) else None for b, e in v.items()} for k, v in ve_u.items()},
                        **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
             log_metrics(metrics, rec)
             progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"], ent=rec["entropy"])
@@ -1329,12 +1338,14 @@ def stage_rl(cfg, device):
         label = "REINFORCE++ (sparse)" if cfg.kernel == "constant" else label + " sparse"
     print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + cfg.eval_episodes - 1}), SR / SPL in %:")
     table([("SFT", before), (label, after)])
-    value_error = {k: float(np.mean(v)) if v else None for k, v in ve.items()}
-    print(f"value error |G - V|: " + ", ".join(f"{k} {v:.3f}" if v is not None else f"{k} -" for k, v in value_error.items()))
+    by_kernel = {k: {b: float(total / n) if n else None for b, (total, n) in v.items()} for k, v in ve.items()}
+    print("value error |G - V| of each kernel's baseline on the same buffers (trained with: *):")
+    for k, v in by_kernel.items():
+        print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()))
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
     return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if cfg.kernel == "timestep" else None, reward=cfg.reward,
                              row=label, before=before, after=after,
-                             value_error=value_error, episodes=u * ROLLOUT_BATCH, evals=evals,
+                             value_error=by_kernel[cfg.kernel], value_error_by_kernel=by_kernel, episodes=u * ROLLOUT_BATCH, evals=evals,
                              seconds=round(time.time() - t0, 1)), metrics)
 
 

@@ -824,10 +824,12 @@ def test_tiny_rl_run(sft_run):
     out, _ = sft_run
     summary = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "4", "--ppo-epochs", "1"])
     assert summary["episodes"] == 16 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
+    assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)        # every kernel, on the same buffers
+    assert summary["value_error"] == summary["value_error_by_kernel"]["timestep"]
     assert os.path.exists(os.path.join(out, "rl-timestep-s30.pt"))
     with open(os.path.join(out, "rl-timestep-s30.jsonl")) as f:
         lines = [json.loads(x) for x in f]
-    assert lines[0]["update"] == 1 and {"sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200"} <= set(lines[0])
+    assert lines[0]["update"] == 1 and {"sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200", "ve_by_kernel"} <= set(lines[0])
     assert lines[-1]["stage"] == "rl"
 
 
