@@ -1292,10 +1292,11 @@ def stage_rl(cfg, device):
                     tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
                 buffer.append((tr["rewards"], tr["seed"]))
             rewards, groups = [b[0] for b in buffer], [b[1] for b in buffer]
-            A, _, _ = hapo_advantages(rewards, groups, len(trajs), cfg.kernel, cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch")
-            ve_u = {}  # every kernel's baseline on this same buffer: VE compared without run-to-run noise
+            # every kernel on this same buffer: trains with cfg.kernel's A, compares VE without run-to-run noise
+            est = {k: hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch")
+                   for k in KERNELS}
+            A, ve_u = est[cfg.kernel][0], {k: value_error(*est[k][1:]) for k in KERNELS}
             for k in KERNELS:
-                ve_u[k] = value_error(*hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, norm="none")[1:])
                 for b, e in ve_u[k].items():                              # running sums and counts
                     ve[k][b][0], ve[k][b][1] = ve[k][b][0] + e.sum(), ve[k][b][1] + len(e)
             with torch.no_grad():
