@@ -1296,6 +1296,7 @@ def stage_rl(cfg, device):
             est = {k: hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch")
                    for k in KERNELS}
             A, ve_u = est[cfg.kernel][0], {k: value_error(*est[k][1:]) for k in KERNELS}
+            ve_mean = {k: {b: float(e.mean()) if len(e) else None for b, e in v.items()} for k, v in ve_u.items()}
             for k in KERNELS:
                 for b, e in ve_u[k].items():                              # running sums and counts
                     ve[k][b][0], ve[k][b][1] = ve[k][b][0] + e.sum(), ve[k][b][1] + len(e)
@@ -1321,8 +1322,7 @@ def stage_rl(cfg, device):
                     stats.append(dict(loss=loss.item(), **s))
             rec = dict(update=u, episodes=u * ROLLOUT_BATCH, sr=100 * float(np.mean([t["success"] for t in trajs])),
                        ret=float(np.mean([t["rewards"].sum() for t in trajs])), steps=float(np.mean(lens)),
-                       **{"ve" + ("" if b == "all" else "_" + b): float(e.mean()) if len(e) else None for b, e in ve_u[cfg.kernel].items()},
-                       ve_by_kernel={k: {b: float(e.mean()) if len(e) else None for b, e in v.items()} for k, v in ve_u.items()},
+                       **{"ve" + ("" if b == "all" else "_" + b): x for b, x in ve_mean[cfg.kernel].items()}, ve_by_kernel=ve_mean,
                        **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
             log_metrics(metrics, rec)
             progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"], ent=rec["entropy"])
