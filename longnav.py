@@ -454,10 +454,11 @@ def render(body, house):
 
 
 # ============================================================================ environment
-@lru_cache(maxsize=64)
+@lru_cache(maxsize=256)
 def episode(seed):
     """Everything static about an episode seed: the house, its grid, the target category, the goal
-    field, the start pose and the oracle horizon. Cached: RL rolls out each episode group_size times."""
+    field, the start pose and the oracle horizon. Cached (~0.6 MB each): RL rolls out each episode
+    group_size times, and the SFT stage evaluates the same 200 episodes twice."""
     rng = np.random.default_rng(seed)
     house = make_house(rng)
     grid = Grid(house)
@@ -714,11 +715,20 @@ class Pruner:
         return keep
 
 
-def prune_masks(frames, delta):
-    """The mask a rollout would record for one trajectory's frames (T, H, W, 3)."""
-    p, x = Pruner(1, delta, len(frames)), prune_features(torch.as_tensor(frames))
-    live = torch.ones(1, dtype=torch.bool)
-    return torch.cat([p(x[t:t + 1], live) for t in range(len(frames))]).numpy()
+def prune_masks(trajectories, delta, rows=32):
+    """The masks a rollout would record for each trajectory's frames (T_i, H, W, 3), computed `rows`
+    trajectories at a time (similar lengths together: little padding), as the rollout does."""
+    out, order = [None] * len(trajectories), sorted(range(len(trajectories)), key=lambda i: len(trajectories[i]))
+    for idx in (order[s:s + rows] for s in range(0, len(order), rows)):
+        T = torch.tensor([len(trajectories[i]) for i in idx])
+        x = torch.zeros(len(idx), int(T.max()), N_PATCH, PRUNE_DIM)
+        for r, i in enumerate(idx):
+            x[r, :T[r]] = prune_features(torch.as_tensor(trajectories[i]))
+        p = Pruner(len(idx), delta, x.shape[1])
+        keep = torch.stack([p(x[:, t], t < T) for t in range(x.shape[1])], 1).numpy()
+        for r, i in enumerate(idx):
+            out[i] = keep[r, :T[r]]
+    return out
 
 
 class KVCache:
@@ -1015,8 +1025,8 @@ def instruction_check(policy, cfg, n=30):
     with each of the five wrong ones. A grounded policy seldom stops beside an object it was not
     asked for; one that learned "stop close to something" scores both alike."""
     demos = [demonstrate(CHECK_SEEDS + i) for i in range(n)]
-    for d in demos:
-        d["keep"] = prune_masks(d["frames"], cfg.delta)
+    for d, m in zip(demos, prune_masks([d["frames"] for d in demos], cfg.delta)):
+        d["keep"] = m
     stop = torch.as_tensor(np.concatenate([d["actions"] for d in demos]) == STOP, device=policy.device)
     p = []
     for shift in range(len(CATEGORIES)):
@@ -1216,8 +1226,8 @@ def pick_device(name):
 def stage_sft(cfg, device):
     torch.manual_seed(cfg.seed)
     demos = make_demos(cfg)
-    for d in demos:  # the masks the policy would have recorded, given the frames (weights-free)
-        d["keep"] = prune_masks(d["frames"], cfg.delta)
+    for d, m in zip(demos, prune_masks([d["frames"] for d in demos], cfg.delta)):
+        d["keep"] = m  # the mask the policy would have recorded, given the frames (weights-free)
     kept = np.mean(np.concatenate([d["keep"][1:].ravel() for d in demos]))
     policy = Policy(cfg.d_model, cfg.layers, cfg.heads).to(device)
     print(f"policy: {sum(p.numel() for p in policy.parameters()):,} parameters; delta {cfg.delta} keeps "
@@ -1446,7 +1456,7 @@ def stage_bench(cfg, device):
     nocache = {}
     with torch.no_grad():
         for k in turns:  # re-encode the whole history each step: what the cache saves
-            ep = dict(frames=frames[:k + 1], actions=np.ones(k + 1, int), keep=prune_masks(frames[:k + 1], cfg.delta), cat=0)
+            ep = dict(frames=frames[:k + 1], actions=np.ones(k + 1, int), keep=prune_masks([frames[:k + 1]], cfg.delta)[0], cat=0)
             s = time.perf_counter()
             for _ in range(3):
                 policy([ep])
@@ -1459,7 +1469,7 @@ def stage_bench(cfg, device):
     demos = [demonstrate(TRAIN_SEEDS + k)["frames"] for k in range(10)]
     for delta in sorted({1.0, 0.98, cfg.delta, 0.9}, reverse=True):
         c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
-        kept = float(np.mean(np.concatenate([prune_masks(f, delta)[1:].ravel() for f in demos])))
+        kept = float(np.mean(np.concatenate([m[1:].ravel() for m in prune_masks(demos, delta)])))
         sr = evaluate(policy, c, f"delta {delta}")["sr"] if os.path.exists(ck) else None
         pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=cached_ms(delta)["400"], sr=sr))
     print(f"pruning (tokens kept on 10 demonstrations; SR on {n_eval} held-out episodes"

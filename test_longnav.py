@@ -455,22 +455,24 @@ def _reference_masks(frames, delta):
 
 def test_pruning_rule_first_frame_and_delta_one():
     frames = L.demonstrate(1_000_600)["frames"]
+    ragged = [frames, L.demonstrate(1_000_603)["frames"], frames[:7], frames[::-1][:30].copy()]  # batched together
     for delta in (0.9, 0.995):
-        m = L.prune_masks(frames, delta)
-        assert m[0].all() and not m.all()
-        assert np.array_equal(m, _reference_masks(frames, delta))
-    assert L.prune_masks(frames, 1.0).all()
-    assert L.prune_masks(np.repeat(frames[:1], 5, 0), 1.0).all()            # even identical frames
+        masks = L.prune_masks(ragged, delta, rows=3)
+        assert masks[0][0].all() and not masks[0].all()
+        for f, m in zip(ragged, masks):
+            assert np.array_equal(m, _reference_masks(f, delta))
+    assert all(m.all() for m in L.prune_masks(ragged, 1.0))
+    assert L.prune_masks([np.repeat(frames[:1], 5, 0)], 1.0)[0].all()      # even identical frames
 
 
 def test_a_future_frame_never_changes_an_earlier_mask():
     frames = L.demonstrate(1_000_601)["frames"]
-    full = L.prune_masks(frames, 0.995)
+    full = L.prune_masks([frames], 0.995)[0]
     k = len(frames) // 2
-    assert np.array_equal(L.prune_masks(frames[:k], 0.995), full[:k])
+    assert np.array_equal(L.prune_masks([frames[:k]], 0.995)[0], full[:k])
     changed = frames.copy()
     changed[k:] = 255 - changed[k:]
-    assert np.array_equal(L.prune_masks(changed, 0.995)[:k], full[:k])
+    assert np.array_equal(L.prune_masks([changed], 0.995)[0][:k], full[:k])
 
 
 def test_pruned_tokens_have_no_influence_on_any_output():
