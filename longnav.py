@@ -3,16 +3,17 @@
 
 The paper fine-tunes a 2B vision-language model in Habitat. Here every idea is kept and every part
 shrunk until it runs on two CPU cores in minutes: a 2.5D pymunk house seen through a raycast camera,
-a tiny multi-turn transformer with a KV cache and online token pruning, a length-balanced imitation
-warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO objective.
+a small vision encoder pretrained on the camera's free labels and then frozen (the VLM's vision
+tower), a tiny multi-turn transformer with a KV cache and online token pruning, a length-balanced
+imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO objective.
 
-    python longnav.py --stage sft     # imitation warm-up, evaluated on held-out houses
+    python longnav.py --stage sft     # encoder pretraining + imitation warm-up, on held-out houses
     python longnav.py --stage rl      # HAPO fine-tuning of the SFT checkpoint
     python longnav.py --stage show    # pictures of a house, a demonstration and what the agent sees
     python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
 
-Sections, in pipeline order: config, world, camera, environment, demonstrator, model, rollout,
-imitation, HAPO, PPO, loops, CLI. "Eq. (n)" refers to the paper's numbered equations.
+Sections, in pipeline order: config, world, camera, environment, demonstrator, vision encoder,
+model, rollout, imitation, HAPO, PPO, loops, CLI. "Eq. (n)" refers to the paper's numbered equations.
 """
 import argparse
 import copy
@@ -53,9 +54,12 @@ class Config:
     device: str = _opt("auto", "auto (CUDA when present), cpu or cuda", ("auto", "cpu", "cuda"))
     delta: float = _opt(0.995, "pruning threshold: a visual token is kept if max cosine < delta (1 keeps all)", lo=0.0, hi=1.0)
     eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)", lo=1)
+    # perception pretraining: the frozen vision encoder E
+    views: int = _opt(40_000, "random training-house views the encoder is pretrained on", lo=1)
+    pretrain_steps: int = _opt(1500, "encoder pretraining steps of 256 views", lo=1)
     # imitation warm-up (Section IV-C, appendix "SFT")
     demos: int = _opt(1000, "demonstrations generated on training houses", lo=1)
-    sft_steps: int = _opt(1200, "imitation gradient steps", lo=1)
+    sft_steps: int = _opt(3000, "imitation gradient steps", lo=1)
     batch: int = _opt(4, "trajectories per imitation step (imitation is compute-bound: small batches, many steps)", lo=1)
     lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
     sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for stop bias) or random", ("uniform", "random"))
@@ -422,7 +426,10 @@ def shade(z):
 
 
 def render(body, house):
-    """Raycast 2.5D RGB frame (IMG_H, IMG_W, 3) uint8, and what the camera sees of objects.
+    """Raycast 2.5D RGB frame (IMG_H, IMG_W, 3) uint8, what the camera sees of objects (category,
+    hit point, object index), and per column what its ray hit (IMG_W, 4): the object category
+    index in OBJECTS (-1: none), the wall's room type index, the object's and the wall's depth (m).
+    The last are the free labels of perception pretraining.
 
     One ray per column from the agent's centre. A ray first queries walls and objects; if it hits an
     object, a second wall-only query finds the wall behind it, so an object shorter than the wall
@@ -450,7 +457,9 @@ def render(body, house):
     img = np.where(((_ROWS >= top) & (_ROWS < bot))[..., None], (wall_rgb * shade(wall_z)[:, None])[None], img)
     top, bot = IMG_H / 2 - FOCAL * (obj_h - CAM_H) / obj_z, IMG_H / 2 + FOCAL * CAM_H / obj_z
     img = np.where(((_ROWS >= top) & (_ROWS < bot))[..., None], (obj_rgb * shade(obj_z)[:, None])[None], img)
-    return img.astype(np.uint8), seen
+    n_walls = 2 * len(ROOM_TYPES)
+    cols = np.stack([np.where(obj_c >= 0, obj_c - n_walls, -1), np.array(wall_c) // 2, obj_z, wall_z], 1)
+    return img.astype(np.uint8), seen, cols
 
 
 # ============================================================================ environment
@@ -529,7 +538,7 @@ class NavEnv:
         return self._obs(), self._info()
 
     def _obs(self):
-        self.rgb, self.seen = render(self.body, self.house)
+        self.rgb, self.seen, self.cols = render(self.body, self.house)
         return {"rgb": self.rgb, "instruction": CATEGORIES.index(self.category)}
 
     @property
@@ -668,37 +677,139 @@ def demonstrate(seed, max_steps=EVAL_STEPS):
                 oracle=info["oracle_horizon"])
 
 
-# ============================================================================ model
+# ============================================================================ vision encoder
+# The paper's policy starts from a pretrained VLM whose vision tower is frozen while the language
+# model learns to act. Ours gets the same: a small strip encoder E, pretrained for about a minute
+# on labels the raycaster gives for free (what each strip's columns hit, and how far), then frozen.
+# Imitation and RL then spend their compute on acting, not on learning to see, and a frame's
+# features are computed once: for pruning (Eq. 6, as the paper writes it), the policy and PPO.
 N_PATCH = 8                       # visual tokens per frame: column strips of 8 columns
 PATCH_W = IMG_W // N_PATCH
+FEAT = 64                         # width of one visual feature x_t (per strip)
+LABELS = len(OBJECTS) + 1 + len(ROOM_TYPES) + 2   # per strip: what (objects, none; wall type), how far
+PRETRAIN_SEEDS = 3_000_000     # training houses from here, 100 views each; one more in ten scores E
+
+
+class Encoder(nn.Module):
+    """E (Eq. 5): a frame (N, H, W, 3) uint8 -> N_PATCH features (N, P, FEAT), one per strip. Each
+    4 x 4 pixel patch goes through one small shared layer (a colour detector), the strip's 24
+    patch features are mixed into one vector, and a LayerNorm without weights keeps every feature
+    at one scale, so cosine similarities (pruning) and the projector see comparable vectors."""
+
+    def __init__(self):
+        super().__init__()
+        self.pix = nn.Linear(4 * 4 * 3, 32)
+        self.patch = nn.Linear(32 * (IMG_H // 4) * (PATCH_W // 4), FEAT)
+
+    def forward(self, frames):
+        N = frames.shape[0]
+        pix = frames.view(N, IMG_H // 4, 4, N_PATCH, PATCH_W // 4, 4, 3).permute(0, 3, 1, 4, 2, 5, 6)
+        pix = pix.flatten(4).float().div(255).sub(0.5)                      # (N, P, H/4, W/4P, 48)
+        return F.layer_norm(self.patch(F.gelu(self.pix(pix)).flatten(2)), (FEAT,))
+
+
+def strip_labels(cols):
+    """Per strip, from render's columns (N, IMG_W, 4): the share of its columns whose ray hits each
+    object category or none, the share hitting each room type's wall, the mean log depth of the
+    wall, and of the object where one shows (0 where none). (N, P, LABELS) float32."""
+    N, obj, room = len(cols), cols[..., 0].astype(int), cols[..., 1].astype(int)
+    strips = lambda x: x.reshape(N, N_PATCH, PATCH_W, *x.shape[2:])
+    what = strips(np.eye(len(OBJECTS) + 1)[obj + 1]).mean(2)            # column 0: no object
+    wall = strips(np.eye(len(ROOM_TYPES))[room]).mean(2)
+    shows = strips(obj >= 0)
+    obj_depth = strips(np.log(np.where(obj >= 0, cols[..., 2], 1.0))).sum(2) / np.maximum(shows.sum(2), 1)
+    wall_depth = strips(np.log(cols[..., 3])).mean(2)
+    return np.concatenate([what, wall, wall_depth[..., None], obj_depth[..., None]], -1).astype(np.float32)
+
+
+def random_views(seed, n=100):
+    """n views of training house `seed` from random free poses (at the agent's headings): frames
+    (n, H, W, 3) and their strip labels. Perception pretraining's data."""
+    rng = np.random.default_rng(seed)
+    house = make_house(rng)
+    free, body = np.argwhere(Grid(house).free), Body(house)
+    frames, cols = [], []
+    for iy, ix in free[rng.integers(len(free), size=n)]:
+        body.place((ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL, int(rng.integers(360 // TURN_DEG)))
+        img, _, c = render(body, house)
+        frames.append(img)
+        cols.append(c)
+    return np.stack(frames), strip_labels(np.stack(cols))
+
+
+def encoder_loss(pred, y):
+    """Soft cross-entropy on what the strip shows (objects, walls), squared error on the depths."""
+    o, w = len(OBJECTS) + 1, len(ROOM_TYPES)
+    ce = lambda p, q: -(q * F.log_softmax(p, -1)).sum(-1).mean()
+    return ce(pred[..., :o], y[..., :o]) + ce(pred[..., o:o + w], y[..., o:o + w]) + F.mse_loss(pred[..., o + w:], y[..., o + w:])
+
+
+def pretrain_encoder(cfg, device):
+    """Perception pretraining, cached in the run folder under a key of what it depends on. Returns
+    the frozen encoder and its report: held-out accuracy of the strip's main object category (on
+    strips showing one), of its wall's room type, and the seconds spent."""
+    torch.manual_seed(cfg.seed)
+    key = source_key("world", "model", cfg.seed, cfg.views, cfg.pretrain_steps)
+    path, encoder = os.path.join(cfg.out, f"encoder-{key}.pt"), Encoder().to(device)
+    if os.path.exists(path):
+        try:
+            ck = torch.load(path, map_location=device, weights_only=True)
+            encoder.load_state_dict(ck["encoder"])
+            print(f"loaded the pretrained encoder from {path} (held-out object accuracy {100 * ck['report']['object_acc']:.1f} %)")
+            return encoder.requires_grad_(False).eval(), ck["report"]
+        except Exception as e:  # a torn or foreign file: make it again
+            print(f"encoder cache {path} unreadable ({type(e).__name__}); pretraining again")
+    t0 = time.time()
+    houses = -(-cfg.views // 100)                      # to train on; then a tenth as many held out
+    views = parallel(random_views, [PRETRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(houses + max(1, houses // 10))], "views")
+    frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
+    labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
+    n = 100 * houses                                   # views before n train E, the rest score it
+    head = nn.Linear(FEAT, LABELS).to(device)          # a linear probe: features must be linearly readable
+    opt = torch.optim.AdamW([*encoder.parameters(), *head.parameters()], lr=3e-3, weight_decay=0.0)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.pretrain_steps)
+    gen, progress = torch.Generator().manual_seed(cfg.seed), Progress(cfg.pretrain_steps, "pretrain", "steps")
+    for step in range(1, cfg.pretrain_steps + 1):
+        idx = torch.randint(n, (256,), generator=gen)
+        loss = encoder_loss(head(encoder(frames[idx].to(device))), labels[idx].to(device))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        progress.update(step, loss=loss.item())
+    with torch.no_grad():
+        pred, y = head(encoder(frames[n:].to(device))).cpu(), labels[n:]
+    o = len(OBJECTS) + 1
+    has = y[..., 1:o].sum(-1) > 0.5                    # strips mostly showing an object
+    report = dict(object_acc=float((pred[..., 1:o].argmax(-1) == y[..., 1:o].argmax(-1))[has].float().mean()),
+                  wall_acc=float((pred[..., o:-2].argmax(-1) == y[..., o:-2].argmax(-1)).float().mean()),
+                  seconds=round(time.time() - t0, 1))
+    save_atomic(path, lambda f: torch.save(dict(encoder=encoder.state_dict(), report=report), f))
+    print(f"encoder: held-out strips, main object {100 * report['object_acc']:.1f} % right, wall's room type "
+          f"{100 * report['wall_acc']:.1f} %; {report['seconds']:.0f} s; cached in {path}")
+    return encoder.requires_grad_(False).eval(), report
+
+
+# ============================================================================ model
 START = len(ACTIONS)              # the "previous action" token of the first step
-PRUNE_DIM = (IMG_H // 4) * (PATCH_W // 2) * 3
 SLOT_ACT, SLOT_INSTR = N_PATCH, N_PATCH + 1
 
 
-def prune_features(frames):
-    """The vectors online pruning compares (Eq. 6): each strip's pixels pooled 4 x 2, centred and
-    unit-normalised. The paper compares x_t with cached keys from a frozen vision encoder; our
-    encoder learns from scratch, so we compare its frozen input instead. Masks then depend only
-    on the frames, never on the weights: a trajectory's mask is fixed once recorded."""
-    x = frames.float().div(255).sub(0.5)                                   # (B, H, W, 3)
-    B = x.shape[0]
-    x = x.view(B, IMG_H // 4, 4, N_PATCH, PATCH_W // 2, 2, 3).mean((2, 5))  # (B, H/4, P, W/2P, 3)
-    return F.normalize(x.permute(0, 2, 1, 3, 4).reshape(B, N_PATCH, -1), dim=-1)
-
-
 class Pruner:
-    """Online token pruning (Eq. 6) for a batch of episodes: a visual token is kept iff its
-    maximum cosine similarity to the kept visual tokens of earlier steps is below delta. Causal by
-    construction; the first frame is always kept whole; delta >= 1 keeps everything."""
+    """Online token pruning (Eq. 6) for a batch of episodes: a visual token is kept iff the maximum
+    cosine similarity of its frozen-encoder feature x_t to the cached features of the kept visual
+    tokens of earlier steps is below delta. The encoder is frozen, so a trajectory's mask is fixed
+    once recorded, in SFT and RL alike. Causal by construction; the first frame is always kept
+    whole; delta >= 1 keeps everything."""
 
     def __init__(self, rows, delta, max_steps, device="cpu"):
         self.delta = delta
-        self.hist = torch.zeros(rows, max_steps * N_PATCH + N_PATCH, PRUNE_DIM, device=device)
+        self.hist = torch.zeros(rows, max_steps * N_PATCH + N_PATCH, FEAT, device=device)
         self.n = torch.zeros(rows, dtype=torch.long, device=device)  # kept tokens held per row
 
-    def __call__(self, feats, live):
-        rows = feats.shape[0]
+    def __call__(self, x, live):
+        """x: this step's frozen-encoder features (B, P, FEAT); live: rows still running."""
+        feats, rows = F.normalize(x, dim=-1), x.shape[0]
         if self.delta >= 1.0:
             return live[:, None].expand(rows, N_PATCH).clone()
         N = int(self.n.max())
@@ -716,14 +827,14 @@ class Pruner:
 
 
 def prune_masks(trajectories, delta, rows=32):
-    """The masks a rollout would record for each trajectory's frames (T_i, H, W, 3), computed `rows`
+    """The masks a rollout would record for each trajectory's features (T_i, P, FEAT), computed `rows`
     trajectories at a time (similar lengths together: little padding), as the rollout does."""
     out, order = [None] * len(trajectories), sorted(range(len(trajectories)), key=lambda i: len(trajectories[i]))
     for idx in (order[s:s + rows] for s in range(0, len(order), rows)):
         T = torch.tensor([len(trajectories[i]) for i in idx])
-        x = torch.zeros(len(idx), int(T.max()), N_PATCH, PRUNE_DIM)
+        x = torch.zeros(len(idx), int(T.max()), N_PATCH, FEAT)
         for r, i in enumerate(idx):
-            x[r, :T[r]] = prune_features(torch.as_tensor(trajectories[i]))
+            x[r, :T[r]] = torch.as_tensor(trajectories[i])
         p = Pruner(len(idx), delta, x.shape[1])
         keep = torch.stack([p(x[:, t], t < T) for t in range(x.shape[1])], 1).numpy()
         for r, i in enumerate(idx):
@@ -779,7 +890,8 @@ class Block(nn.Module):
 class Policy(nn.Module):
     """A tiny decoder-only VLA. An episode is one conversation (Eq. 2): the instruction token, then
     per step t the kept visual tokens f_t of frame v_t (Eq. 5-7) and the token e_{t-1} of the
-    previous action. The action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so
+    previous action. A visual token is the frozen encoder's feature x_t of one strip through a
+    trainable projector, as a VLM projects its vision tower's output into the language model. The action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so
     it sees the current frame; that token also carries the goal, as a multi-turn prompt restates it
     each turn. Positions: every token has its step index (RoPE, in the attention) and its slot
     (which strip, action or instruction), so removing pruned tokens never changes what the rest mean."""
@@ -787,11 +899,8 @@ class Policy(nn.Module):
     def __init__(self, d_model=64, layers=2, heads=4):
         super().__init__()
         self.dims = dict(d_model=d_model, layers=layers, heads=heads)
-        # E: a strip -> a visual token. Each 4 x 4 pixel patch goes through one small shared layer (a
-        # non-linear colour detector: a linear map of the whole strip learns "my target's colour is
-        # here" far more slowly), then the strip's 24 patch features are mixed into one token.
-        self.pix = nn.Linear(4 * 4 * 3, 32)
-        self.patch = nn.Linear(32 * (IMG_H // 4) * (PATCH_W // 4), d_model)
+        self.encoder = Encoder().requires_grad_(False)                    # E, pretrained and frozen
+        self.proj = nn.Sequential(nn.Linear(FEAT, d_model), nn.GELU(), nn.Linear(d_model, d_model))  # as a VLM's merger
         self.act = nn.Embedding(len(ACTIONS) + 1, d_model)             # D: previous action (or START)
         self.instr = nn.Embedding(len(CATEGORIES), d_model)
         self.slot = nn.Embedding(N_PATCH + 2, d_model)
@@ -805,14 +914,21 @@ class Policy(nn.Module):
     def device(self):
         return self.head.weight.device
 
-    def tokens(self, frames, prev, t, keep, cat):
+    def trainable(self):
+        return [p for p in self.parameters() if p.requires_grad]
+
+    @torch.no_grad()
+    def encode(self, frames, chunk=4096):
+        """x_t = E(v_t) (Eq. 5) for frames (N, H, W, 3) uint8, numpy or torch: (N, P, FEAT) float32."""
+        frames = torch.as_tensor(frames)
+        return torch.cat([self.encoder(frames[i:i + chunk].to(self.device)) for i in range(0, len(frames), chunk)])
+
+    def tokens(self, feats, prev, t, keep, cat):
         """Tokens of N steps (N, P + 2, d), their validity and step index: [instruction (valid at
-        t = 0 only), P visual tokens (valid where kept; only those are encoded), previous action]."""
-        N, s = frames.shape[0], self.slot.weight
-        pix = frames.view(N, IMG_H // 4, 4, N_PATCH, PATCH_W // 4, 4, 3).permute(0, 3, 1, 4, 2, 5, 6)[keep]
-        pix = pix.flatten(3).float().div_(255).sub_(0.5)                    # (kept, H/4, W/4P, 4 * 4 * 3)
+        t = 0 only), P visual tokens (valid where kept; only those are projected), previous action]."""
+        N, s = feats.shape[0], self.slot.weight
         vis = torch.zeros(N, N_PATCH, s.shape[1], device=s.device)
-        vis[keep] = self.patch(F.gelu(self.pix(pix)).flatten(1))                   # x_t = E(v_t), Eq. (5)
+        vis[keep] = self.proj(feats[keep])                                   # f_t = m_t x_t, Eq. (6)
         x = torch.cat([(self.instr(cat) + s[SLOT_INSTR])[:, None], vis + s[:N_PATCH],
                        (self.act(prev) + self.instr(cat) + s[SLOT_ACT])[:, None]], 1)  # e_{t-1} = D(a_{t-1})
         valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
@@ -829,10 +945,10 @@ class Policy(nn.Module):
         return KVCache(len(self.blocks), rows, cap, h, d // h, self.device)
 
     @torch.no_grad()
-    def step(self, cache, frames, prev, t, keep, cat, live):
+    def step(self, cache, feats, prev, t, keep, cat, live):
         """One rollout step for a batch: feed only each row's new (kept) tokens, compacted to the
         left, attend to the cache, return the action logits (B, 4) read at e_{t-1}."""
-        x, valid, pos = self.tokens(frames, prev, t, keep, cat)
+        x, valid, pos = self.tokens(feats, prev, t, keep, cat)
         valid &= live[:, None]
         k = valid.sum(1)
         order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :int(k.max())]
@@ -844,18 +960,18 @@ class Policy(nn.Module):
         return logits[torch.arange(len(k)), (k - 1).clamp(min=0), :len(ACTIONS)]
 
     def forward(self, episodes):
-        """One causal pass over whole recorded episodes (teacher forcing, PPO), each with its own
-        kept-token mask. Returns per-token action logits (B, L, 4), the positions (B, L) of action
+        """One causal pass over whole recorded episodes (teacher forcing, PPO): their frozen-encoder
+        features "feats", computed once when the episode was recorded, each with its kept-token mask. Returns per-token action logits (B, L, 4), the positions (B, L) of action
         tokens (whose rows are the per-step action logits, in step order) and the grounding logit
         (B, L): does the step's frame show the target? (imitation's auxiliary label)."""
         dev, T = self.device, [len(e["actions"]) for e in episodes]
-        frames, acts, keep = (torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
-                              for k in ("frames", "actions", "keep"))
+        feats, acts, keep = (torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
+                             for k in ("feats", "actions", "keep"))
         t = torch.as_tensor(np.concatenate([np.arange(n) for n in T]), device=dev)
         prev = acts.roll(1)                                                    # a_{t-1}; START at t = 0
         prev[t == 0] = START
         cat = torch.as_tensor(np.repeat([e["cat"] for e in episodes], T), device=dev)
-        x, valid, pos = self.tokens(frames, prev, t, keep, cat)
+        x, valid, pos = self.tokens(feats, prev, t, keep, cat)
         is_act = torch.zeros_like(valid)
         is_act[:, -1] = True
         seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens, in order
@@ -872,9 +988,10 @@ class Policy(nn.Module):
 @torch.no_grad()
 def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=None):
     """Batched multi-turn rollout: up to `rows` episodes step together, one forward per step for all
-    of them; a finished row takes the next seed. Actions are sampled from the policy (seeded by
-    gen). Returns one dict per seed: actions, log-probs, rewards, success, SPL, ...; with record,
-    also the frames and kept-token masks that make the one-pass recomputation exact."""
+    of them; a finished row takes the next seed. Each frame is encoded once by the frozen E, for
+    pruning and for the policy. Actions are sampled from the policy (seeded by gen). Returns one
+    dict per seed: actions, log-probs, rewards, success, SPL, ...; with record, also the features
+    and kept-token masks that make PPO's one-pass recomputation exact without re-encoding a pixel."""
     policy.eval()
     dev = policy.device
     B = min(rows, len(seeds))
@@ -892,23 +1009,24 @@ def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=N
             obs, info = envs[r].reset(s)
             cache.n[r], pruner.n[r], t[r], prev[r], cat[r] = 0, 0, 0, START, obs["instruction"]
             frames[r] = obs["rgb"]
-            cur[r] = dict(index=i, seed=s, cat=obs["instruction"], oracle=info["oracle_horizon"], frames=[],
+            cur[r] = dict(index=i, seed=s, cat=obs["instruction"], oracle=info["oracle_horizon"], feats=[],
                           keep=[], actions=[], logp=[], rewards=[], dist=[info["distance"]])
     for r in range(B):
         start(r)
     done = 0
     while any(c is not None for c in cur):
         live = torch.tensor([c is not None for c in cur], device=dev)
-        fr = torch.from_numpy(frames).to(dev)
-        keep = pruner(prune_features(fr), live)
-        logp = F.log_softmax(policy.step(cache, fr, prev, t, keep, cat, live).float(), -1).cpu()
+        x = policy.encode(frames)                                                    # Eq. (5)
+        keep = pruner(x, live)                                                       # Eq. (6)
+        logp = F.log_softmax(policy.step(cache, x, prev, t, keep, cat, live).float(), -1).cpu()
+        x, keep_np = x.cpu().numpy(), keep.cpu().numpy()
         a = torch.multinomial(logp.exp(), 1, generator=gen)[:, 0]                   # Eq. (8)
         for r, c in enumerate(cur):
             if c is None:
                 continue
             if record:
-                c["frames"].append(frames[r].copy())
-                c["keep"].append(keep[r].cpu().numpy())
+                c["feats"].append(x[r])
+                c["keep"].append(keep_np[r])
             obs, rew, term, trunc, info = envs[r].step(int(a[r]))
             c["actions"].append(int(a[r]))
             c["logp"].append(float(logp[r, a[r]]))
@@ -964,10 +1082,7 @@ def make_demos(cfg):
     """Demonstrations on training houses, generated once (two processes) and cached in the run
     folder under a key of everything they depend on."""
     seeds = [TRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(cfg.demos)]
-    src = open(__file__).read()   # the world, camera and demonstrator sections define the demos
-    world = src[src.index("# " + "=" * 76 + " world"):src.index("# " + "=" * 76 + " model")]
-    key = hashlib.sha1(f"{seeds[0]} {len(seeds)} {world}".encode()).hexdigest()[:10]
-    path = os.path.join(cfg.out, f"demos-{key}.npz")
+    path = os.path.join(cfg.out, f"demos-{source_key('world', 'vision encoder', seeds[0], len(seeds))}.npz")
     if os.path.exists(path):
         try:
             z = np.load(path)
@@ -977,12 +1092,7 @@ def make_demos(cfg):
                     zip(*(np.split(z[k], ends[:-1]) for k in DEMO_ARRAYS), z["cats"])]
         except Exception as e:  # a torn or foreign file: make it again
             print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
-    import multiprocessing
-    demos, progress = [], Progress(len(seeds), "demos", "demos")
-    with multiprocessing.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
-        for d in pool.imap(demonstrate, seeds, chunksize=4):
-            demos.append(d)
-            progress.update(len(demos), success=100 * np.mean([x["success"] for x in demos]))
+    demos = parallel(demonstrate, seeds, "demos", success=lambda ds: 100 * np.mean([d["success"] for d in ds]))
     lengths = np.array([len(d["actions"]) for d in demos])
     save_atomic(path, lambda f: np.savez(f, lengths=lengths, cats=np.array([d["cat"] for d in demos]),
                                          **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}))
@@ -1013,6 +1123,18 @@ class LengthSampler:
 GROUND_W = 3.0
 
 
+def attach_features(policy, demos, delta):
+    """Each demonstration's frames encoded once by the frozen E (then dropped: imitation never
+    needs a pixel again) and the kept-token masks a rollout would record for them."""
+    lengths = [len(d["frames"]) for d in demos]
+    feats = policy.encode(np.concatenate([d.pop("frames") for d in demos])).cpu().numpy()
+    for d, f in zip(demos, np.split(feats, np.cumsum(lengths)[:-1])):
+        d["feats"] = f
+    for d, m in zip(demos, prune_masks([d["feats"] for d in demos], delta)):
+        d["keep"] = m
+    return demos
+
+
 def il_loss(logits, targets, is_act):
     """Eq. (10): negative log-likelihood of the demonstrated actions, only at action tokens."""
     return F.cross_entropy(logits[is_act], targets[is_act])
@@ -1024,9 +1146,7 @@ def instruction_check(policy, cfg, n=30):
     nor for evaluation: the mean p(STOP) at the demonstrator's STOP steps with the right goal, and
     with each of the five wrong ones. A grounded policy seldom stops beside an object it was not
     asked for; one that learned "stop close to something" scores both alike."""
-    demos = [demonstrate(CHECK_SEEDS + i) for i in range(n)]
-    for d, m in zip(demos, prune_masks([d["frames"] for d in demos], cfg.delta)):
-        d["keep"] = m
+    demos = attach_features(policy, [demonstrate(CHECK_SEEDS + i) for i in range(n)], cfg.delta)
     stop = torch.as_tensor(np.concatenate([d["actions"] for d in demos]) == STOP, device=policy.device)
     p = []
     for shift in range(len(CATEGORIES)):
@@ -1175,6 +1295,25 @@ class Progress:
         print(f"[{self.label}] {done}/{self.total} {shown} | {rate:.3g} {self.unit}/s | ETA {eta:.0f}s", flush=True)
 
 
+def parallel(fn, items, label, **show):
+    """[fn(x) for x in items] in two processes (spawned: safe beside torch's threads), with progress
+    lines showing show's metrics of the results so far."""
+    import multiprocessing
+    out, progress = [], Progress(len(items), label, label)
+    with multiprocessing.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
+        for x in pool.imap(fn, items, chunksize=4):
+            out.append(x)
+            progress.update(len(out), **{k: f(out) for k, f in show.items()})
+    return out
+
+
+def source_key(first, last, *settings):
+    """A short hash of this file's sections `first` up to `last` and of settings: what a cache
+    (demonstrations, the pretrained encoder) depends on, so an edit there makes it anew."""
+    src, mark = open(__file__).read(), "# " + "=" * 76 + " "
+    return hashlib.sha1(f"{settings} {src[src.index(mark + first):src.index(mark + last)]}".encode()).hexdigest()[:10]
+
+
 def save_atomic(path, write):
     """Write through a temporary file and rename: an interrupted run never leaves a torn file."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
@@ -1198,8 +1337,14 @@ def finish(stage, summary, metrics_path=None):
     return summary
 
 
+def digest(module):
+    """A fingerprint of a module's weights: the frozen encoder must be the one the policy learned on."""
+    return hashlib.sha1(b"".join(t.cpu().numpy().tobytes() for t in module.state_dict().values())).hexdigest()[:16]
+
+
 def save_checkpoint(path, policy, opt, cfg, **extra):
-    state = dict(model=policy.state_dict(), dims=policy.dims, optimizer=opt.state_dict(), config=dataclasses.asdict(cfg), **extra)
+    state = dict(model=policy.state_dict(), dims=policy.dims, encoder=digest(policy.encoder), optimizer=opt.state_dict(),
+                 config=dataclasses.asdict(cfg), **extra)
     save_atomic(path, lambda f: torch.save(state, f))
 
 
@@ -1214,6 +1359,9 @@ def load_checkpoint(path, device, make_with):
     except Exception as e:
         sys.exit(f"error: {path} is not a readable longnav checkpoint ({type(e).__name__}: {str(e)[:120]}); "
                  f"delete it and run: {make_with}")
+    if ck.get("encoder") != digest(policy.encoder):
+        sys.exit(f"error: the vision encoder in {path} is not the one its policy learned on (fingerprint "
+                 f"{digest(policy.encoder)}, recorded {ck.get('encoder')}); make it anew with: {make_with}")
     return policy, ck
 
 
@@ -1224,19 +1372,21 @@ def pick_device(name):
 
 
 def stage_sft(cfg, device):
-    torch.manual_seed(cfg.seed)
+    t0 = time.time()
     demos = make_demos(cfg)
-    for d, m in zip(demos, prune_masks([d["frames"] for d in demos], cfg.delta)):
-        d["keep"] = m  # the mask the policy would have recorded, given the frames (weights-free)
-    kept = np.mean(np.concatenate([d["keep"][1:].ravel() for d in demos]))
+    encoder, pretrained = pretrain_encoder(cfg, device)
+    torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same seed, the same policy
     policy = Policy(cfg.d_model, cfg.layers, cfg.heads).to(device)
-    print(f"policy: {sum(p.numel() for p in policy.parameters()):,} parameters; delta {cfg.delta} keeps "
-          f"{100 * kept:.0f} % of visual tokens after the first frame")
+    policy.encoder.load_state_dict(encoder.state_dict())
+    demos = attach_features(policy, demos, cfg.delta)
+    kept = np.mean(np.concatenate([d["keep"][1:].ravel() for d in demos]))
+    print(f"policy: {sum(p.numel() for p in policy.trainable()):,} trainable parameters beside the frozen encoder's "
+          f"{sum(p.numel() for p in policy.encoder.parameters()):,}; delta {cfg.delta} keeps {100 * kept:.0f} % of "
+          f"visual tokens after the first frame")
     ck_path, metrics = os.path.join(cfg.out, "sft.pt"), os.path.join(cfg.out, "sft.jsonl")
     open(metrics, "w").close()
-    t0 = time.time()
     untrained = evaluate(policy, cfg, "untrained")
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=0.01)
+    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.sft_steps)  # linear decay
     sampler = LengthSampler([len(d["actions"]) for d in demos], cfg.sampling, np.random.default_rng(cfg.seed))
     progress, losses, step = Progress(cfg.sft_steps, "sft", "steps"), [], 0
@@ -1251,7 +1401,7 @@ def stage_sft(cfg, device):
             loss = il_loss(logits, targets, is_act) + GROUND_W * F.binary_cross_entropy_with_logits(seen[is_act], sees)
             opt.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+            torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
             opt.step()
             sched.step()
             losses.append(loss.item())
@@ -1270,7 +1420,8 @@ def stage_sft(cfg, device):
           f"{check['wrong']:.3f} with a wrong one (a grounded policy: far lower)")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
     return finish("sft", dict(untrained=untrained, trained=trained, instruction=check, loss_first=losses[0], loss_last=float(np.mean(losses[-20:])),
-                              seconds=round(time.time() - t0, 1)), metrics)
+                              encoder_accuracy=dict(object=pretrained["object_acc"], wall=pretrained["wall_acc"]),
+                              pretrain_seconds=pretrained["seconds"], seconds=round(time.time() - t0, 1)), metrics)
 
 
 def stage_rl(cfg, device):
@@ -1278,7 +1429,7 @@ def stage_rl(cfg, device):
     sft_path = os.path.join(cfg.out, "sft.pt")
     policy, _ = load_checkpoint(sft_path, device, f"python longnav.py --stage sft --out {cfg.out}")
     ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT reference
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.rl_lr, weight_decay=0.0)
+    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
     name = f"rl-{cfg.kernel}" + (f"-s{cfg.sigma:g}" if cfg.kernel == "timestep" else "") + ("-sparse" if cfg.reward == "sparse" else "")
     ck_path, metrics = os.path.join(cfg.out, name + ".pt"), os.path.join(cfg.out, name + ".jsonl")
     open(metrics, "w").close()
@@ -1327,7 +1478,7 @@ def stage_rl(cfg, device):
                                        steps([np.full(lens[i], 1 / (len(mb) * lens[i])) for i in mb]), gen)
                     opt.zero_grad()
                     loss.backward()
-                    torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+                    torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
                     opt.step()
                     stats.append(dict(loss=loss.item(), **s))
             rec = dict(update=u, episodes=u * ROLLOUT_BATCH, sr=100 * float(np.mean([t["success"] for t in trajs])),
@@ -1444,10 +1595,10 @@ def stage_bench(cfg, device):
         for r in range(repeats):
             cache, pruner = policy.new_cache(1, 401), Pruner(1, delta, 401, device)
             for t in range(401):
-                fr = torch.from_numpy(frames[t:t + 1]).to(device)
                 s = time.perf_counter()
-                keep = pruner(prune_features(fr), live)
-                policy.step(cache, fr, torch.tensor([FORWARD if t else START], device=device), torch.tensor([t], device=device),
+                x = policy.encode(frames[t:t + 1])
+                keep = pruner(x, live)
+                policy.step(cache, x, torch.tensor([FORWARD if t else START], device=device), torch.tensor([t], device=device),
                             keep, torch.zeros(1, dtype=torch.long, device=device), live)
                 ms[r, t] = 1e3 * (time.perf_counter() - s)
         return {str(k): float(np.median(ms[:, k - 9:k + 1])) for k in turns}
@@ -1456,18 +1607,18 @@ def stage_bench(cfg, device):
     nocache = {}
     with torch.no_grad():
         for k in turns:  # re-encode the whole history each step: what the cache saves
-            ep = dict(frames=frames[:k + 1], actions=np.ones(k + 1, int), keep=prune_masks([frames[:k + 1]], cfg.delta)[0], cat=0)
             s = time.perf_counter()
             for _ in range(3):
-                policy([ep])
+                x = policy.encode(frames[:k + 1]).cpu().numpy()
+                policy([dict(feats=x, actions=np.ones(k + 1, int), keep=prune_masks([x], cfg.delta)[0], cat=0)])
             nocache[str(k)] = 1e3 * (time.perf_counter() - s) / 3
     print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in turns))
     print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
     print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
     # 3. pruning: tokens kept on demonstrations, latency at 400 turns, success of the SFT checkpoint
     pruning, n_eval = [], min(cfg.eval_episodes, 100)
-    demos = [demonstrate(TRAIN_SEEDS + k)["frames"] for k in range(10)]
-    for delta in sorted({1.0, 0.98, cfg.delta, 0.9}, reverse=True):
+    demos = [policy.encode(demonstrate(TRAIN_SEEDS + k)["frames"]).cpu().numpy() for k in range(10)]
+    for delta in sorted({1.0, 0.998, cfg.delta, 0.99, 0.98}, reverse=True):
         c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
         kept = float(np.mean(np.concatenate([m[1:].ravel() for m in prune_masks(demos, delta)])))
         sr = evaluate(policy, c, f"delta {delta}")["sr"] if os.path.exists(ck) else None

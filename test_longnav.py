@@ -148,14 +148,14 @@ def test_forward_slides_along_a_wall_hit_obliquely():
 def test_turns_are_exactly_thirty_degrees():
     house = hall([L.Obj("sofa", 6.0, 3.5, 0.7, 0.3)])
     b = body_in(house, 5.0, 2.0, heading=0)
-    first, _ = L.render(b, house)
+    first, *_ = L.render(b, house)
     b.act(L.LEFT)
     assert b.heading * L.TURN_DEG == 30
     b.act(L.RIGHT), b.act(L.RIGHT)
     assert b.heading * L.TURN_DEG % 360 == 330
     for _ in range(13):
         b.act(L.LEFT)
-    again, _ = L.render(b, house)                    # a full turn: the very same picture
+    again, *_ = L.render(b, house)                    # a full turn: the very same picture
     assert b.heading == 0 and np.array_equal(first, again)
     assert b.pos == (5.0, 2.0)
 
@@ -277,7 +277,7 @@ def _direction(rgb):
 
 def test_camera_shows_the_object_in_front_and_the_wall_above_it():
     house = hall([L.Obj("sofa", 11.6, 2.0, 0.3, 0.7)])             # against the east wall
-    img, seen = L.render(body_in(house, 9.5, 2.0, heading=0), house)
+    img, seen, cols = L.render(body_in(house, 9.5, 2.0, heading=0), house)
     centre = img[:, L.IMG_W // 2 - 2:L.IMG_W // 2 + 2].astype(float)
     f, z_obj, z_wall = L.FOCAL, 11.3 - 9.5, 11.9 - 9.5
     obj_top = L.IMG_H / 2 - f * (0.9 - L.CAM_H) / z_obj            # pinhole: sofa 0.9 m high
@@ -296,15 +296,43 @@ def test_camera_shows_the_object_in_front_and_the_wall_above_it():
     assert {c for c, *_ in seen} == {"sofa"}
     # a face square to the view has one depth across the columns that see it: no fish-eye
     r = int(L.IMG_H / 2 + 2)                                        # a row inside the sofa band
-    cols = [c for c in range(L.IMG_W) if _direction(img[r, c]) @ sofa > 0.999]
-    assert len(cols) > 8 and len({tuple(img[r, c]) for c in cols}) == 1
+    on = [c for c in range(L.IMG_W) if _direction(img[r, c]) @ sofa > 0.999]
+    assert len(on) > 8 and len({tuple(img[r, c]) for c in on}) == 1
+    # the columns' labels say the same: the sofa where its colour is, at its depth, the wall behind
+    sofa_cols = np.flatnonzero(cols[:, 0] == list(L.OBJECTS).index("sofa"))
+    assert set(on) <= set(sofa_cols) and np.all(cols[cols[:, 0] < 0, 2] == np.inf)
+    np.testing.assert_allclose(cols[on, 2], z_obj, atol=1e-3)
+    np.testing.assert_allclose(cols[8:-8, 3], z_wall, atol=1e-3)              # the edges see the side walls
+    assert np.all(cols[:, 1] == list(L.ROOM_TYPES).index("living_room"))
+
+
+def test_strip_labels_are_shares_and_log_depths_of_the_columns():
+    """The pretraining labels of a strip, computed here from the columns by hand."""
+    rng = np.random.default_rng(0)
+    cols = np.stack([rng.integers(-1, len(L.OBJECTS), (3, L.IMG_W)), rng.integers(0, len(L.ROOM_TYPES), (3, L.IMG_W)),
+                     rng.uniform(0.3, 5, (3, L.IMG_W)), rng.uniform(0.3, 9, (3, L.IMG_W))], -1)
+    cols[..., 2] = np.where(cols[..., 0] < 0, np.inf, cols[..., 2])
+    cols[0, :L.PATCH_W, 0] = -1                                         # a strip showing no object
+    y = L.strip_labels(cols)
+    o = len(L.OBJECTS) + 1
+    for n in range(3):
+        for p in range(L.N_PATCH):
+            c = cols[n, p * L.PATCH_W:(p + 1) * L.PATCH_W]
+            for k in range(-1, len(L.OBJECTS)):
+                assert y[n, p, k + 1] == pytest.approx(np.mean(c[:, 0] == k))
+            for k in range(len(L.ROOM_TYPES)):
+                assert y[n, p, o + k] == pytest.approx(np.mean(c[:, 1] == k))
+            assert y[n, p, -2] == pytest.approx(np.mean(np.log(c[:, 3])), abs=1e-5)
+            shows = c[:, 0] >= 0
+            assert y[n, p, -1] == pytest.approx(np.mean(np.log(c[shows, 2])) if shows.any() else 0.0, abs=1e-5)
+    assert y[0, 0, 0] == 1.0 and y[0, 0, -1] == 0.0
 
 
 def test_camera_wall_colour_and_slice_height_shrink_with_distance():
     house = hall()
     heights, brightness = [], []
     for z in (4.0, 6.0, 8.0):
-        img, seen = L.render(body_in(house, 11.9 - z, 2.0, heading=0), house)
+        img, seen, _ = L.render(body_in(house, 11.9 - z, 2.0, heading=0), house)
         col = img[:, L.IMG_W // 2].astype(float)
         wall = np.array([_direction(px) @ _direction(L.ROOM_TYPES["living_room"][0]) > 0.999 for px in col])
         heights.append(wall.sum())
@@ -442,9 +470,27 @@ def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
     assert (kept.all() if delta == 1.0 else kept.mean() < 0.9)
 
 
-def _reference_masks(frames, delta):
+def test_recorded_features_are_the_encoders_features_of_the_replayed_frames():
+    """PPO reuses what the rollout computed: replaying the recorded actions in a fresh environment
+    renders the same frames, and the frozen encoder gives them exactly the recorded features."""
+    pol = _walker(3)
+    eps = L.rollout(pol, [1_000_510, 1_000_511, 1_000_512], 30, L.Config().delta, torch.Generator().manual_seed(1), rows=2, record=True)
+    for ep in eps:
+        env = L.NavEnv(30)
+        frames = [env.reset(ep["seed"])[0]["rgb"]]
+        for a in ep["actions"][:-1]:
+            frames.append(env.step(int(a))[0]["rgb"])
+        assert np.array_equal(ep["feats"], pol.encode(np.stack(frames)).numpy())
+
+
+def _features(frames, seed=0):
+    torch.manual_seed(seed)
+    return L.Policy().encode(frames).numpy()
+
+
+def _reference_masks(feats, delta):
     """Eq. (6) written out: keep a token iff its max cosine to every kept token before is < delta."""
-    feats = L.prune_features(torch.as_tensor(frames)).numpy()
+    feats = feats / np.linalg.norm(feats, axis=-1, keepdims=True)
     hist, masks = np.zeros((0, feats.shape[-1])), []
     for t, f in enumerate(feats):
         keep = np.ones(len(f), bool) if (t == 0 or delta >= 1) else (f @ hist.T).max(1) < delta
@@ -454,9 +500,9 @@ def _reference_masks(frames, delta):
 
 
 def test_pruning_rule_first_frame_and_delta_one():
-    frames = L.demonstrate(1_000_600)["frames"]
-    ragged = [frames, L.demonstrate(1_000_603)["frames"], frames[:7], frames[::-1][:30].copy()]  # batched together
-    for delta in (0.9, 0.995):
+    frames = _features(L.demonstrate(1_000_600)["frames"])
+    ragged = [frames, _features(L.demonstrate(1_000_603)["frames"]), frames[:7], frames[::-1][:30].copy()]  # batched together
+    for delta in (0.9, L.Config().delta):
         masks = L.prune_masks(ragged, delta, rows=3)
         assert masks[0][0].all() and not masks[0].all()
         for f, m in zip(ragged, masks):
@@ -467,26 +513,26 @@ def test_pruning_rule_first_frame_and_delta_one():
 
 def test_a_future_frame_never_changes_an_earlier_mask():
     frames = L.demonstrate(1_000_601)["frames"]
-    full = L.prune_masks([frames], 0.995)[0]
-    k = len(frames) // 2
-    assert np.array_equal(L.prune_masks([frames[:k]], 0.995)[0], full[:k])
+    delta, k = L.Config().delta, len(frames) // 2
+    full = L.prune_masks([_features(frames)], delta)[0]
+    assert not full.all()
+    assert np.array_equal(L.prune_masks([_features(frames[:k])], delta)[0], full[:k])
     changed = frames.copy()
     changed[k:] = 255 - changed[k:]
-    assert np.array_equal(L.prune_masks([changed], 0.995)[0][:k], full[:k])
+    assert np.array_equal(L.prune_masks([_features(changed)], delta)[0][:k], full[:k])
 
 
 def test_pruned_tokens_have_no_influence_on_any_output():
     pol = _walker(1, stop=-8.0)
-    ep = L.rollout(pol, [1_000_602], 40, 0.995, torch.Generator().manual_seed(0), record=True)[0]
+    ep = L.rollout(pol, [1_000_602], 40, L.Config().delta, torch.Generator().manual_seed(0), record=True)[0]
     assert not ep["keep"].all()
-    scribbled = dict(ep, frames=ep["frames"].copy())
-    strips = scribbled["frames"].reshape(len(ep["frames"]), L.IMG_H, L.N_PATCH, L.PATCH_W, 3)
+    scribbled = dict(ep, feats=ep["feats"].copy())
     rng = np.random.default_rng(0)
     for t, p in zip(*np.nonzero(~ep["keep"])):
-        strips[t, :, p] = rng.integers(0, 256, strips[t, :, p].shape)
+        scribbled["feats"][t, p] = rng.normal(0, 3, L.FEAT)
     np.testing.assert_allclose(_onepass_logp(pol, [scribbled]), _onepass_logp(pol, [ep]), atol=1e-6)
     t, p = map(int, np.argwhere(ep["keep"][1:])[0])
-    strips[t + 1, :, p] = 255 - strips[t + 1, :, p]                             # a kept token does count
+    scribbled["feats"][t + 1, p] *= -1                                          # a kept token does count
     assert (_onepass_logp(pol, [scribbled]) - _onepass_logp(pol, [ep])).abs().max() > 1e-4
 
 
@@ -507,7 +553,7 @@ def test_rope_scores_depend_only_on_how_many_steps_apart():
 # ---------------------------------------------------------------------------- imitation
 def test_il_loss_counts_only_action_positions():
     pol = _walker(2)
-    eps = L.rollout(pol, [1_000_700, 1_000_701], 20, 0.995, torch.Generator().manual_seed(0), record=True)
+    eps = L.rollout(pol, [1_000_700, 1_000_701], 20, L.Config().delta, torch.Generator().manual_seed(0), record=True)
     logits, is_act, _ = pol(eps)
     targets = torch.zeros(is_act.shape, dtype=torch.long)
     targets[is_act] = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
@@ -799,7 +845,8 @@ def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
 
 
 # ---------------------------------------------------------------------------- stages and CLI
-TINY = ["--demos", "6", "--sft-steps", "25", "--batch", "3", "--eval-episodes", "4", "--seed", "3"]
+TINY = ["--demos", "6", "--sft-steps", "25", "--batch", "3", "--eval-episodes", "4", "--seed", "3", "--views", "300",
+        "--pretrain-steps", "30"]
 
 
 @pytest.fixture(scope="module")
@@ -822,8 +869,15 @@ def test_tiny_sft_run_lowers_the_loss_and_writes_a_loadable_checkpoint(sft_run):
     assert {k: v for k, v in again.items() if k != "seconds"} == {k: v for k, v in summary.items() if k != "seconds"}
 
 
+def _encoder_weights(path, prefix="encoder."):
+    state = torch.load(path, weights_only=True)
+    state = state.get("model", state.get("encoder"))
+    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)} if prefix else state
+
+
 def test_tiny_rl_run(sft_run):
-    out, _ = sft_run
+    out, sft = sft_run
+    assert set(sft["encoder_accuracy"]) == {"object", "wall"} and 0 < sft["pretrain_seconds"] < sft["seconds"]
     summary = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "4", "--ppo-epochs", "1"])
     assert summary["episodes"] == 16 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
     assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)        # every kernel, on the same buffers
@@ -833,6 +887,32 @@ def test_tiny_rl_run(sft_run):
         lines = [json.loads(x) for x in f]
     assert lines[0]["update"] == 1 and {"sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200", "ve_by_kernel"} <= set(lines[0])
     assert lines[-1]["stage"] == "rl"
+    # the vision encoder stays frozen: bit-identical in the pretraining cache, after SFT and after RL
+    [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
+    pretrained = _encoder_weights(os.path.join(out, cache), prefix="")
+    for ck in ("sft.pt", "rl-timestep-s30.pt"):
+        after = _encoder_weights(os.path.join(out, ck))
+        assert after.keys() == pretrained.keys() and all(torch.equal(after[k], pretrained[k]) for k in after)
+    ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
+    policy = L.Policy()
+    policy.load_state_dict(ck["model"])
+    assert not torch.equal(policy.proj[0].weight, L.Policy().proj[0].weight)   # ... while the rest learned
+
+
+def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(sft_run, tmp_path, capsys):
+    out, _ = sft_run
+    [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
+    cfg = L.parse_args(["--out", str(tmp_path)] + TINY)
+    (tmp_path / cache).write_bytes(open(os.path.join(out, cache), "rb").read()[:300])   # torn
+    encoder, _ = L.pretrain_encoder(cfg, torch.device("cpu"))
+    assert "unreadable" in capsys.readouterr().out
+    state = _encoder_weights(os.path.join(out, cache), prefix="")
+    assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in state.items())  # the same seed: the same encoder
+    ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
+    ck["model"]["encoder.patch.bias"] += 0.01                                  # an encoder it never learned on
+    torch.save(ck, tmp_path / "sft.pt")
+    with pytest.raises(SystemExit, match="vision encoder in .* is not the one its policy learned on.*--stage sft"):
+        L.main(["--stage", "rl", "--out", str(tmp_path)])
 
 
 def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
