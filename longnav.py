@@ -730,7 +730,8 @@ def random_views(seed, n=100):
     free, body = np.argwhere(Grid(house).free), Body(house)
     frames, cols = [], []
     for iy, ix in free[rng.integers(len(free), size=n)]:
-        body.place((ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL, int(rng.integers(360 // TURN_DEG)))
+        x, y = (ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL
+        body.place(x, y, int(rng.integers(360 // TURN_DEG)))
         img, _, c = render(body, house)
         frames.append(img)
         cols.append(c)
@@ -741,7 +742,8 @@ def encoder_loss(pred, y):
     """Soft cross-entropy on what the strip shows (objects, walls), squared error on the depths."""
     o, w = len(OBJECTS) + 1, len(ROOM_TYPES)
     ce = lambda p, q: -(q * F.log_softmax(p, -1)).sum(-1).mean()
-    return ce(pred[..., :o], y[..., :o]) + ce(pred[..., o:o + w], y[..., o:o + w]) + F.mse_loss(pred[..., o + w:], y[..., o + w:])
+    what, wall, depth = (slice(0, o), slice(o, o + w), slice(o + w, None))
+    return ce(pred[..., what], y[..., what]) + ce(pred[..., wall], y[..., wall]) + F.mse_loss(pred[..., depth], y[..., depth])
 
 
 def pretrain_encoder(cfg, device):
@@ -755,13 +757,15 @@ def pretrain_encoder(cfg, device):
         try:
             ck = torch.load(path, map_location=device, weights_only=True)
             encoder.load_state_dict(ck["encoder"])
-            print(f"loaded the pretrained encoder from {path} (held-out object accuracy {100 * ck['report']['object_acc']:.1f} %)")
+            print(f"loaded the pretrained encoder from {path} (held-out object accuracy "
+                  f"{100 * ck['report']['object_acc']:.1f} %)")
             return encoder.requires_grad_(False).eval(), ck["report"]
         except Exception as e:  # a torn or foreign file: make it again
             print(f"encoder cache {path} unreadable ({type(e).__name__}); pretraining again")
     t0 = time.time()
     houses = -(-cfg.views // 100)                      # to train on; then a tenth as many held out
-    views = parallel(random_views, [PRETRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(houses + max(1, houses // 10))], "views")
+    seeds = [PRETRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(houses + max(1, houses // 10))]
+    views = parallel(random_views, seeds, "views", "houses")
     frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
     labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
     n = 100 * houses                                   # views before n train E, the rest score it
@@ -891,9 +895,9 @@ class Policy(nn.Module):
     """A tiny decoder-only VLA. An episode is one conversation (Eq. 2): the instruction token, then
     per step t the kept visual tokens f_t of frame v_t (Eq. 5-7) and the token e_{t-1} of the
     previous action. A visual token is the frozen encoder's feature x_t of one strip through a
-    trainable projector, as a VLM projects its vision tower's output into the language model. The action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so
-    it sees the current frame; that token also carries the goal, as a multi-turn prompt restates it
-    each turn. Positions: every token has its step index (RoPE, in the attention) and its slot
+    trainable projector, as a VLM projects its vision tower's output into the language model. The
+    action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so it sees the current
+    frame; that token also carries the goal, as a multi-turn prompt restates it each turn. Positions: every token has its step index (RoPE, in the attention) and its slot
     (which strip, action or instruction), so removing pruned tokens never changes what the rest mean."""
 
     def __init__(self, d_model=64, layers=2, heads=4):
@@ -1092,7 +1096,7 @@ def make_demos(cfg):
                     zip(*(np.split(z[k], ends[:-1]) for k in DEMO_ARRAYS), z["cats"])]
         except Exception as e:  # a torn or foreign file: make it again
             print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
-    demos = parallel(demonstrate, seeds, "demos", success=lambda ds: 100 * np.mean([d["success"] for d in ds]))
+    demos = parallel(demonstrate, seeds, "demos", "demos", success=lambda ds: 100 * np.mean([d["success"] for d in ds]))
     lengths = np.array([len(d["actions"]) for d in demos])
     save_atomic(path, lambda f: np.savez(f, lengths=lengths, cats=np.array([d["cat"] for d in demos]),
                                          **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}))
@@ -1291,15 +1295,15 @@ class Progress:
             return
         self.last, rate = now, done / max(now - self.t0, 1e-9)
         eta = (self.total - done) / max(rate, 1e-9)
-        shown = " ".join(f"{k} {v:.3g}" for k, v in metrics.items())
-        print(f"[{self.label}] {done}/{self.total} {shown} | {rate:.3g} {self.unit}/s | ETA {eta:.0f}s", flush=True)
+        shown = "".join(f" {k} {v:.3g}" for k, v in metrics.items())
+        print(f"[{self.label}] {done}/{self.total}{shown} | {rate:.3g} {self.unit}/s | ETA {eta:.0f}s", flush=True)
 
 
-def parallel(fn, items, label, **show):
+def parallel(fn, items, label, unit, **show):
     """[fn(x) for x in items] in two processes (spawned: safe beside torch's threads), with progress
     lines showing show's metrics of the results so far."""
     import multiprocessing
-    out, progress = [], Progress(len(items), label, label)
+    out, progress = [], Progress(len(items), label, unit)
     with multiprocessing.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
         for x in pool.imap(fn, items, chunksize=4):
             out.append(x)
@@ -1649,7 +1653,10 @@ def main(argv=None):
     if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (see the stages)
         signal.signal(signal.SIGINT, _interrupt)
         signal.signal(signal.SIGTERM, _interrupt)
-    return {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}[cfg.stage](cfg, device)
+    try:
+        return {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}[cfg.stage](cfg, device)
+    except KeyboardInterrupt:  # outside a training loop (which saves its checkpoint itself)
+        sys.exit("\ninterrupted: what was finished is saved (caches and checkpoints are written whole or not at all)")
 
 
 if __name__ == "__main__":
