@@ -687,6 +687,9 @@ N_PATCH = 8                       # visual tokens per frame: column strips of 8 
 PATCH_W = IMG_W // N_PATCH
 FEAT = 64                         # width of one visual feature x_t (per strip)
 LABELS = len(OBJECTS) + 1 + len(ROOM_TYPES) + 2   # per strip: what (objects, none; wall type), how far
+WHAT = slice(0, len(OBJECTS) + 1)                 # ... laid out: no object, then each category,
+WALL = slice(WHAT.stop, WHAT.stop + len(ROOM_TYPES))  # each room type's wall, the two log depths
+DEPTH = slice(WALL.stop, LABELS)
 PRETRAIN_SEEDS = 3_000_000     # training houses from here, 100 views each; one more in ten scores E
 
 
@@ -740,10 +743,8 @@ def random_views(seed, n=100):
 
 def encoder_loss(pred, y):
     """Soft cross-entropy on what the strip shows (objects, walls), squared error on the depths."""
-    o, w = len(OBJECTS) + 1, len(ROOM_TYPES)
     ce = lambda p, q: -(q * F.log_softmax(p, -1)).sum(-1).mean()
-    what, wall, depth = (slice(0, o), slice(o, o + w), slice(o + w, None))
-    return ce(pred[..., what], y[..., what]) + ce(pred[..., wall], y[..., wall]) + F.mse_loss(pred[..., depth], y[..., depth])
+    return ce(pred[..., WHAT], y[..., WHAT]) + ce(pred[..., WALL], y[..., WALL]) + F.mse_loss(pred[..., DEPTH], y[..., DEPTH])
 
 
 def pretrain_encoder(cfg, device):
@@ -783,10 +784,10 @@ def pretrain_encoder(cfg, device):
         progress.update(step, loss=loss.item())
     with torch.no_grad():
         pred, y = head(encoder(frames[n:].to(device))).cpu(), labels[n:]
-    o = len(OBJECTS) + 1
-    has = y[..., 1:o].sum(-1) > 0.5                    # strips mostly showing an object
-    report = dict(object_acc=float((pred[..., 1:o].argmax(-1) == y[..., 1:o].argmax(-1))[has].float().mean()),
-                  wall_acc=float((pred[..., o:-2].argmax(-1) == y[..., o:-2].argmax(-1)).float().mean()),
+    objects = slice(1, WHAT.stop)                      # the categories, without "no object"
+    has = y[..., objects].sum(-1) > 0.5                # strips mostly showing an object
+    report = dict(object_acc=float((pred[..., objects].argmax(-1) == y[..., objects].argmax(-1))[has].float().mean()),
+                  wall_acc=float((pred[..., WALL].argmax(-1) == y[..., WALL].argmax(-1)).float().mean()),
                   seconds=round(time.time() - t0, 1))
     save_atomic(path, lambda f: torch.save(dict(encoder=encoder.state_dict(), report=report), f))
     print(f"encoder: held-out strips, main object {100 * report['object_acc']:.1f} % right, wall's room type "
@@ -897,8 +898,9 @@ class Policy(nn.Module):
     previous action. A visual token is the frozen encoder's feature x_t of one strip through a
     trainable projector, as a VLM projects its vision tower's output into the language model. The
     action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so it sees the current
-    frame; that token also carries the goal, as a multi-turn prompt restates it each turn. Positions: every token has its step index (RoPE, in the attention) and its slot
-    (which strip, action or instruction), so removing pruned tokens never changes what the rest mean."""
+    frame; that token also carries the goal, as a multi-turn prompt restates it each turn.
+    Positions: every token has its step index (RoPE, in the attention) and its slot (which strip,
+    action or instruction), so removing pruned tokens never changes what the rest mean."""
 
     def __init__(self, d_model=64, layers=2, heads=4):
         super().__init__()
@@ -965,7 +967,8 @@ class Policy(nn.Module):
 
     def forward(self, episodes):
         """One causal pass over whole recorded episodes (teacher forcing, PPO): their frozen-encoder
-        features "feats", computed once when the episode was recorded, each with its kept-token mask. Returns per-token action logits (B, L, 4), the positions (B, L) of action
+        features "feats", computed once when the episode was recorded, each with its kept-token
+        mask. Returns per-token action logits (B, L, 4), the positions (B, L) of action
         tokens (whose rows are the per-step action logits, in step order) and the grounding logit
         (B, L): does the step's frame show the target? (imitation's auxiliary label)."""
         dev, T = self.device, [len(e["actions"]) for e in episodes]
@@ -1023,14 +1026,15 @@ def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=N
         x = policy.encode(frames)                                                    # Eq. (5)
         keep = pruner(x, live)                                                       # Eq. (6)
         logp = F.log_softmax(policy.step(cache, x, prev, t, keep, cat, live).float(), -1).cpu()
-        x, keep_np = x.cpu().numpy(), keep.cpu().numpy()
+        if record:  # to the host once per step, not once per row
+            x, keep = x.cpu().numpy(), keep.cpu().numpy()
         a = torch.multinomial(logp.exp(), 1, generator=gen)[:, 0]                   # Eq. (8)
         for r, c in enumerate(cur):
             if c is None:
                 continue
             if record:
                 c["feats"].append(x[r])
-                c["keep"].append(keep_np[r])
+                c["keep"].append(keep[r])
             obs, rew, term, trunc, info = envs[r].step(int(a[r]))
             c["actions"].append(int(a[r]))
             c["logp"].append(float(logp[r, a[r]]))
