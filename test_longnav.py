@@ -306,6 +306,45 @@ def test_camera_shows_the_object_in_front_and_the_wall_above_it():
     assert np.all(cols[:, 1] == list(L.ROOM_TYPES).index("living_room"))
 
 
+def pymunk_columns(body, house):
+    """The camera's columns as pymunk itself sees them, one segment query per column: the nearest
+    solid; if it is an object, a walls-only query for the wall behind. (IMG_W, 4) as render's."""
+    x, y = body.pos
+    walls = {tuple(w[:4]): w[4] for w in house.walls}
+    out, ray = [], 100.0
+    for a in math.radians(body.heading * L.TURN_DEG) + L.COL_ANGLES:
+        end, row = (x + ray * math.cos(a), y + ray * math.sin(a)), [-1, -1, np.inf, np.inf]
+        hit = body.space.segment_query_first((x, y), end, 0.0, pymunk.ShapeFilter(mask=L.WALLS | L.OBJS))
+        if isinstance(hit.shape, pymunk.Poly):
+            c = hit.shape.bb.center()
+            o = min(house.objects, key=lambda o: math.dist((o.x, o.y), c))
+            row[0], row[2] = list(L.OBJECTS).index(o.cat), hit.alpha * ray
+            hit = body.space.segment_query_first((x, y), end, 0.0, pymunk.ShapeFilter(mask=L.WALLS))
+        room = walls[(hit.shape.a.x, hit.shape.a.y, hit.shape.b.x, hit.shape.b.y)]
+        row[1], row[3] = list(L.ROOM_TYPES).index(house.types[room]), hit.alpha * ray
+        out.append(row)
+    out = np.array(out)
+    out[:, 2:] *= np.cos(L.COL_ANGLES)[:, None]                        # perpendicular depths
+    return out
+
+
+def test_camera_sees_what_pymunk_segment_queries_see():
+    """render casts all rays at once in numpy; pymunk's own queries, one per column, must agree on
+    what every column hits and how far, in 40 houses from random free poses and headings."""
+    rng, cols, ref = np.random.default_rng(0), [], []
+    for s in range(40):
+        house = L.episode(L.TRAIN_SEEDS + s)[0]
+        free = np.argwhere(L.Grid(house).free)
+        for iy, ix in free[rng.integers(len(free), size=20)]:
+            b = body_in(house, (ix + rng.uniform(0.25, 0.75)) * L.CELL, (iy + rng.uniform(0.25, 0.75)) * L.CELL,
+                        int(rng.integers(12)))
+            cols.append(L.render(b, house)[2])
+            ref.append(pymunk_columns(b, house))
+    cols, ref = np.array(cols), np.array(ref)
+    np.testing.assert_array_equal(cols[..., :2], ref[..., :2])
+    np.testing.assert_allclose(cols[..., 2:], ref[..., 2:], atol=1e-6)
+
+
 def test_strip_labels_are_shares_and_log_depths_of_the_columns():
     """The pretraining labels of a strip, computed here from the columns by hand."""
     rng = np.random.default_rng(0)
