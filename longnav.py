@@ -9,11 +9,14 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
 
     python longnav.py --stage sft     # encoder pretraining + imitation warm-up, on held-out houses
     python longnav.py --stage rl      # HAPO fine-tuning of the SFT checkpoint
-    python longnav.py --stage show    # pictures of a house, a demonstration and what the agent sees
+    python longnav.py --stage show    # pictures: the walks of demonstrator and policy, learning curves
     python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
+    torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft and rl use
+                                                        # every core by default: --ranks)
 
-Sections, in pipeline order: config, world, camera, environment, demonstrator, vision encoder,
-model, rollout, imitation, HAPO, PPO, loops, CLI. "Eq. (n)" refers to the paper's numbered equations.
+Sections, in pipeline order: config (and data-parallel ranks), world, camera, environment,
+demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, loops, CLI. "Eq. (n)" refers
+to the paper's numbered equations.
 """
 import argparse
 import copy
@@ -35,6 +38,7 @@ import numpy as np
 import pymunk
 import torch
 import torch.nn as nn
+import torch.distributed as dist
 import torch.nn.functional as F
 
 # ============================================================================ config
@@ -73,6 +77,8 @@ class Config:
     rl_lr: float = _opt(1e-4, "RL learning rate", lo=0.0)
     ppo_epochs: int = _opt(1, "passes over each batch of 16 new trajectories", lo=1)
     eval_every: int = _opt(0, "RL updates between held-out evaluations (0: only before and after)", lo=0)
+    ranks: int = _opt(0, "processes for sft and rl (torch.distributed data parallel): 0 = one per core, at most 4 "
+                         "(one per GPU on CUDA); 1 = a single process", lo=0, hi=4)
     # model (defaults sized for a CPU)
     d_model: int = _opt(64, "transformer width", lo=8)
     layers: int = _opt(2, "transformer blocks", lo=1)
@@ -93,7 +99,73 @@ def parse_args(argv=None):
             p.error(f"--{f.name.replace('_', '-')} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
     if cfg.d_model % cfg.heads:
         p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads}")
+    if cfg.ranks > cfg.batch:
+        p.error(f"--ranks {cfg.ranks} needs --batch of at least as many trajectories (got {cfg.batch})")
     return cfg
+
+
+# Data-parallel ranks (torch.distributed). Every rank runs this same program on its share of the
+# episodes and gradients; these helpers put the shares back together in rank order, so each rank
+# holds what one process would have held. One process: each is the identity.
+def rank():
+    return dist.get_rank() if dist.is_initialized() else 0
+
+
+def world():
+    return dist.get_world_size() if dist.is_initialized() else 1
+
+
+def share(items, sizes=None):
+    """This rank's share of a list: contiguous, rank 0 the first; or, given sizes, balanced: the
+    largest first, each to the rank with the least so far (no rank waits long on another)."""
+    if sizes is None:
+        cut = [len(items) * r // world() for r in range(world() + 1)]
+        return items[cut[rank()]:cut[rank() + 1]]
+    load, mine = [0] * world(), []
+    for i in sorted(range(len(items)), key=lambda i: -sizes[i]):
+        r = int(np.argmin(load))
+        load[r] += sizes[i]
+        mine += [items[i]] if r == rank() else []
+    return mine
+
+
+def gather(items, everywhere=True):
+    """The ranks' lists concatenated in rank order (the inverse of share), on every rank or on
+    rank 0 alone (None elsewhere: for data only rank 0 writes)."""
+    if world() == 1:
+        return items
+    parts = [None] * world()
+    if everywhere:
+        dist.all_gather_object(parts, items)
+    else:
+        dist.gather_object(items, parts if rank() == 0 else None, dst=0)
+    return [x for p in parts for x in p] if parts[0] is not None else None
+
+
+def all_cat(x):
+    """Rows of a tensor from every rank, concatenated in rank order, and where this rank's start."""
+    parts = gather([x.cpu()])
+    return torch.cat(parts).to(x.device), sum(len(p) for p in parts[:rank()])
+
+
+def total(x):
+    """A number summed over ranks."""
+    return sum(gather([x]))
+
+
+def sync(module, grads=False):
+    """grads: sum every rank's gradients (each rank's loss is its share of the batch's sum, so the
+    sum is one process's gradient of the whole batch); else give every rank rank 0's weights."""
+    if world() == 1:
+        return
+    ps = [p for p in module.parameters() if p.requires_grad or not grads]
+    flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).ravel() if grads else p.data.ravel() for p in ps])
+    dist.all_reduce(flat) if grads else dist.broadcast(flat, 0)
+    for p, v in zip(ps, flat.split([p.numel() for p in ps])):
+        if grads:
+            p.grad = v.view_as(p).clone()
+        else:
+            p.data.copy_(v.view_as(p))
 
 
 # ============================================================================ world
@@ -160,12 +232,11 @@ class House:
     @cached_property
     def rays(self):
         """The solids as the camera's rays meet them, exactly pymunk's shapes: each one's straight
-        sides as a rectangle (lo, hi and all four corners; a wall, a segment of radius WALL_R, is
-        2 WALL_R wide)
-        and each wall's two rounded ends (discs); per solid the PALETTE row it paints (walls by room
-        type, shaded if they face +-x; objects by category), then -1 for "no object". Of the ends,
-        those no other wall shares (door jambs), each with its wall: the rest are room corners,
-        whose outer quarter no ray from inside a room can reach."""
+        sides as a rectangle (lo, hi and its four corners; a wall, a segment of radius WALL_R, is
+        2 WALL_R wide) and the walls' rounded ends as discs; per solid the PALETTE row it paints
+        (walls by room type, shaded if they face +-x; objects by category), then -1 for "no
+        object". Of the ends, only those no other wall shares (door jambs), each with its wall:
+        the rest are room corners, whose outer quarter no ray from inside a room can reach."""
         box, radius = self.boxes
         half = box[:, 2:] + radius[:, None] * (box[:, 2:] == 0)   # widen a segment across itself
         w = np.array([s[:4] for s in self.walls], float).reshape(-1, 4)
@@ -456,7 +527,7 @@ def render(body, house):
     The last are the free labels of perception pretraining.
 
     One ray per column from the agent's centre, against its body's solids (pymunk's shapes as
-    House.rays writes them), all rays at once in numpy, 4x faster than a pymunk segment query
+    House.rays writes them), all rays at once in numpy, twice as fast as a pymunk segment query
     per column (the test file checks each column against those queries): the nearest wall of each
     ray, and the nearest object if nearer, so an object shorter than the wall shows the wall above
     it. Slice heights use the perpendicular distance (no fish-eye)."""
@@ -464,7 +535,8 @@ def render(body, house):
     d, inv, edges = _RAYS[body.heading], _INV[body.heading], _EDGES[body.heading]
     # only solids not wholly outside one edge of the field of view (a wedge under 180 deg) can be hit
     cx, cy = corners[0] - x, corners[1] - y                                     # (4, solids)
-    near = np.nonzero(~((cx * edges[0, 0] + cy * edges[0, 1] > 0).all(0) | (cx * edges[1, 0] + cy * edges[1, 1] > 0).all(0)))[0]
+    outside = [(cx * e[0] + cy * e[1] > 0).all(0) for e in edges]              # all 4 corners beyond
+    near = np.nonzero(~(outside[0] | outside[1]))[0]
     walls, objs = near[near < n], near[near >= n]
     # rectangles, by slabs: a ray enters a box where it has entered both its x and its y extent
     ax, bx = (lo[0, near] - x) * inv[:, :1], (hi[0, near] - x) * inv[:, :1]   # (W, near solids)
@@ -807,7 +879,7 @@ def pretrain_encoder(cfg, device):
     t0 = time.time()
     houses = -(-cfg.views // 100)                      # to train on; then a tenth as many held out
     seeds = [PRETRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(houses + max(1, houses // 10))]
-    views = parallel(random_views, seeds, "views", "houses")
+    views = shared(random_views, seeds, "views", "houses")
     frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
     labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
     n = 100 * houses                                   # views before n train E, the rest score it
@@ -816,10 +888,11 @@ def pretrain_encoder(cfg, device):
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.pretrain_steps)
     gen, progress = torch.Generator().manual_seed(cfg.seed), Progress(cfg.pretrain_steps, "pretrain", "steps")
     for step in range(1, cfg.pretrain_steps + 1):
-        idx = torch.randint(n, (256,), generator=gen)
-        loss = encoder_loss(head(encoder(frames[idx].to(device))), labels[idx].to(device))
+        idx = share(torch.randint(n, (256,), generator=gen))                  # this rank's part of 256
+        loss = encoder_loss(head(encoder(frames[idx].to(device))), labels[idx].to(device)) * len(idx) / 256
         opt.zero_grad()
         loss.backward()
+        sync(nn.ModuleList([encoder, head]), grads=True)
         opt.step()
         sched.step()
         progress.update(step, loss=loss.item())
@@ -1006,7 +1079,7 @@ class Policy(nn.Module):
         cache.n += k
         return logits[torch.arange(len(k)), (k - 1).clamp(min=0), :len(ACTIONS)]
 
-    def forward(self, episodes):
+    def forward(self, episodes, padded=None):
         """One causal pass over whole recorded episodes (teacher forcing, PPO): their frozen-encoder
         features "feats", computed once when the episode was recorded, each with its kept-token
         mask. Returns per-token action logits (B, L, 4), the positions (B, L) of action
@@ -1024,41 +1097,44 @@ class Policy(nn.Module):
         is_act[:, -1] = True
         seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens, in order
                 zip(*(z.split(T) for z in (x, pos, is_act, valid)))]
-        # One causal pass per episode, not one padded batch: attention then costs sum_i L_i^2, not
-        # B max_i L_i^2 (3x less for uniformly spread lengths), and SDPA's fused causal kernel needs no mask.
-        logits = [self.trunk(x_[None], p_[None], None)[0] for x_, p_, _ in seqs]
-        L = max(len(z) for z in logits)
-        logits = torch.stack([F.pad(z, (0, 0, 0, L - len(z))) for z in logits])
+        L = max(len(x_) for x_, _, _ in seqs)
+        if padded if padded is not None else dev.type == "cuda":  # one padded pass keeps a GPU busy
+            x_, p_ = (torch.stack([F.pad(s[k], (0, 0) * (s[k].dim() - 1) + (0, L - len(s[k]))) for s in seqs]) for k in (0, 1))
+            logits = self.trunk(x_, p_, None)  # padding at the end: causal attention never reads it
+        else:  # on a CPU one causal pass per episode: attention costs sum_i L_i^2, not B max_i L_i^2
+            logits = torch.stack([F.pad(self.trunk(x_[None], p_[None], None)[0], (0, 0, 0, L - len(x_))) for x_, p_, _ in seqs])
         return logits[..., :len(ACTIONS)], torch.stack([F.pad(a_, (0, L - len(a_))) for _, _, a_ in seqs]), logits[..., -1]
 
 
 # ============================================================================ rollout
 @torch.no_grad()
-def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=None):
+def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=None):
     """Batched multi-turn rollout: up to `rows` episodes step together, one forward per step for all
     of them; a finished row takes the next seed. Each frame is encoded once by the frozen E, for
-    pruning and for the policy. Actions are sampled from the policy (seeded by gen). Returns one
-    dict per seed: actions, log-probs, rewards, success, SPL, ...; with record, also the features
-    and kept-token masks that make PPO's one-pass recomputation exact without re-encoding a pixel."""
+    pruning and for the policy. Actions are sampled from the policy, each episode with its own
+    generator seeded by its key, so what an episode does never depends on the rows or the rank it
+    ran beside. Returns one dict per seed: actions, log-probs, rewards, success, SPL, ...; with
+    record, also the features and kept-token masks that make PPO's one-pass recomputation exact
+    without re-encoding a pixel."""
     policy.eval()
     dev = policy.device
     B = min(rows, len(seeds))
     envs, cur, out = [NavEnv(max_steps) for _ in range(B)], [None] * B, [None] * len(seeds)
-    todo = deque(enumerate(seeds))
+    todo = deque(enumerate(zip(seeds, keys)))
     cache, pruner = policy.new_cache(B, max_steps), Pruner(B, delta, max_steps, dev)
     frames = np.zeros((B, IMG_H, IMG_W, 3), np.uint8)
     prev, t, cat = (torch.zeros(B, dtype=torch.long, device=dev) for _ in range(3))
-    progress = Progress(len(seeds), label, "episodes") if label else None
+    progress = Progress(len(seeds), label, "episodes", share=True) if label else None
 
     def start(r):
         cur[r] = None
         if todo:
-            i, s = todo.popleft()
+            i, (s, key) = todo.popleft()
             obs, info = envs[r].reset(s)
             cache.n[r], pruner.n[r], t[r], prev[r], cat[r] = 0, 0, 0, START, obs["instruction"]
             frames[r] = obs["rgb"]
-            cur[r] = dict(index=i, seed=s, cat=obs["instruction"], oracle=info["oracle_horizon"], feats=[],
-                          keep=[], actions=[], logp=[], rewards=[], dist=[info["distance"]])
+            cur[r] = dict(index=i, seed=s, rng=np.random.default_rng(key), cat=obs["instruction"], oracle=info["oracle_horizon"],
+                          feats=[], keep=[], actions=[], logp=[], rewards=[], dist=[info["distance"]])
     for r in range(B):
         start(r)
     done = 0
@@ -1069,7 +1145,8 @@ def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=N
         logp = F.log_softmax(policy.step(cache, x, prev, t, keep, cat, live).float(), -1).cpu()
         if record:  # to the host once per step, not once per row
             x, keep = x.cpu().numpy(), keep.cpu().numpy()
-        a = torch.multinomial(logp.exp(), 1, generator=gen)[:, 0]                   # Eq. (8)
+        p, u = logp.exp().numpy(), np.array([c["rng"].random() if c else 0.0 for c in cur])
+        a = (np.cumsum(p, 1) < u[:, None] * p.sum(1, keepdims=True)).sum(1)       # Eq. (8): a ~ pi
         for r, c in enumerate(cur):
             if c is None:
                 continue
@@ -1083,6 +1160,7 @@ def rollout(policy, seeds, max_steps, delta, gen, rows=16, record=False, label=N
             c["dist"].append(info["distance"])
             if term or trunc:
                 c.update(success=info["success"], spl=info["spl"], steps=info["steps"])
+                del c["rng"]
                 out[c.pop("index")] = {k: np.array(v) if isinstance(v, list) else v for k, v in c.items()}
                 done += 1
                 start(r)
@@ -1105,10 +1183,11 @@ def summarize(episodes):
 
 
 def evaluate(policy, cfg, label):
-    gen = torch.Generator().manual_seed(cfg.seed)
-    eps = rollout(policy, list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)), EVAL_STEPS, cfg.delta, gen,
-                  rows=32, label=f"eval {label}")
-    return summarize(eps)
+    """The held-out table, each rank rolling out its share of the episodes (sampling keyed by the
+    run seed and the episode seed: the same table for any number of ranks)."""
+    seeds = share(list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)))
+    return summarize(gather(rollout(policy, seeds, [(cfg.seed, s) for s in seeds], EVAL_STEPS, cfg.delta, rows=32,
+                                    label=f"eval {label}")))
 
 
 def table(rows):
@@ -1132,22 +1211,31 @@ def make_demos(cfg):
     folder under a key of everything they depend on."""
     seeds = [TRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(cfg.demos)]
     path = os.path.join(cfg.out, f"demos-{source_key('world', 'vision encoder', seeds[0], len(seeds))}.npz")
-    if os.path.exists(path):
-        try:
-            z = np.load(path)
-            ends = np.cumsum(z["lengths"])
-            print(f"loaded {len(ends)} demonstrations from {path}")
-            return [dict(zip(DEMO_ARRAYS, arrays), cat=int(c)) for *arrays, c in
-                    zip(*(np.split(z[k], ends[:-1]) for k in DEMO_ARRAYS), z["cats"])]
-        except Exception as e:  # a torn or foreign file: make it again
-            print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
-    demos = parallel(demonstrate, seeds, "demos", "demos", success=lambda ds: 100 * np.mean([d["success"] for d in ds]))
-    lengths = np.array([len(d["actions"]) for d in demos])
-    save_atomic(path, lambda f: np.savez(f, lengths=lengths, cats=np.array([d["cat"] for d in demos]),
-                                         **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}))
-    print(f"demonstrator: {100 * np.mean([d['success'] for d in demos]):.1f} % success, "
-          f"{lengths.mean():.0f} steps on average; cached in {path}")
-    return [dict({k: d[k] for k in DEMO_ARRAYS}, cat=d["cat"]) for d in demos]
+
+    def load():
+        z = np.load(path)
+        ends = np.cumsum(z["lengths"])
+        return [dict(zip(DEMO_ARRAYS, arrays), cat=int(c)) for *arrays, c in
+                zip(*(np.split(z[k], ends[:-1]) for k in DEMO_ARRAYS), z["cats"])]
+    try:
+        demos = load()
+        print(f"loaded {len(demos)} demonstrations from {path}")
+        return demos
+    except FileNotFoundError:
+        pass
+    except Exception as e:  # a torn or foreign file: make it again
+        print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
+    demos = shared(demonstrate, seeds, "demos", "demos", everywhere=False, success=lambda ds: 100 * np.mean([d["success"] for d in ds]))
+    if rank() == 0:  # which writes the cache every rank then reads
+        lengths = np.array([len(d["actions"]) for d in demos])
+        save_atomic(path, lambda f: np.savez(f, lengths=lengths, cats=np.array([d["cat"] for d in demos]),
+                                             **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}))
+        print(f"demonstrator: {100 * np.mean([d['success'] for d in demos]):.1f} % success, "
+              f"{lengths.mean():.0f} steps on average; cached in {path}")
+    demos = None  # (its frames freed before every rank loads the cache)
+    if world() > 1:
+        dist.barrier()
+    return load()
 
 
 class LengthSampler:
@@ -1291,7 +1379,7 @@ def value_error(G, V):
 # ============================================================================ PPO
 CLIP_LOW, CLIP_HIGH, DUAL_CLIP, KL_BETA = 0.2, 0.28, 3.0, 1e-3       # appendix "RL implementation"
 COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
-ROLLOUT_BATCH, BUFFER = 16, 256                                       # new trajectories; baseline pool
+ROLLOUT_BATCH, BUFFER, PPO_BATCH = 16, 256, 4   # new trajectories per update; baseline pool; minibatch
 
 
 def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_ratio=COV_RATIO):
@@ -1302,7 +1390,9 @@ def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_rat
     KL(pi_theta || pi_ref) over the four actions, beta = 0.001; ClipCov: among steps whose ratio is
     not clipped and whose covariance (A - mean A)(logp - mean logp) lies in (lb, ub), a random
     ratio of them gets no gradient (at least one). weight holds 1 / (B |tau_i|) per step, so the
-    sum is Eq. 11's mean over each trajectory, then over trajectories."""
+    sum is Eq. 11's mean over each trajectory, then over trajectories. With several ranks each
+    holds a share of the minibatch's steps: ClipCov's means and choice, and the statistics, are
+    taken over all of them (all_cat), alike on every rank, so the loss is one process's share."""
     logp_all = F.log_softmax(logits, -1)
     logp = logp_all.gather(1, actions[:, None])[:, 0]
     ratio = torch.exp(torch.clamp(logp - logp_old, -20, 20))
@@ -1310,27 +1400,53 @@ def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_rat
     clipped = l2 > l1
     pg = torch.maximum(l1, l2)
     pg = torch.where(adv < 0, torch.minimum(pg, -DUAL_CLIP * adv), pg)               # dual clip
-    chosen = torch.zeros_like(clipped)
-    if cov_ratio > 0:
-        lp = logp.detach()
-        cov = (adv - adv.mean()) * (lp - lp.mean())
-        cand = torch.nonzero(~clipped & (cov > COV_LB) & (cov < COV_UB))[:, 0]
-        k = max(1, int(cov_ratio * len(adv)))
-        chosen[cand[torch.randperm(len(cand), generator=gen)[:k]]] = True
-    pg = pg * (~chosen)                                                               # ClipCov
     kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                            # full KL
-    loss = (weight * (pg + KL_BETA * kl)).sum()                                   # Eq. (11)
     p = logp_all.detach()
-    stats = dict(kl=kl.detach().mean().item(), clip_frac=clipped.float().mean().item(),
-                 cov_frac=chosen.float().mean().item(), entropy=-(p.exp() * p).sum(-1).mean().item())
+    steps, at = all_cat(torch.stack([adv, logp.detach(), clipped.float(), kl.detach(), -(p.exp() * p).sum(-1)], 1))
+    A, lp, was_clipped = steps[:, 0], steps[:, 1], steps[:, 2] > 0
+    chosen = torch.zeros_like(was_clipped)
+    if cov_ratio > 0:
+        cov = (A - A.mean()) * (lp - lp.mean())
+        cand = torch.nonzero(~was_clipped & (cov > COV_LB) & (cov < COV_UB))[:, 0]
+        chosen[cand[torch.randperm(len(cand), generator=gen)[:max(1, int(cov_ratio * len(A)))]]] = True
+    pg = pg * (~chosen[at:at + len(adv)])                                             # ClipCov
+    loss = (weight * (pg + KL_BETA * kl)).sum()                                   # Eq. (11)
+    stats = dict(kl=steps[:, 3].mean().item(), clip_frac=was_clipped.float().mean().item(),
+                 cov_frac=chosen.float().mean().item(), entropy=steps[:, 4].mean().item())
     return loss, stats
+
+
+def ppo_update(policy, ref, opt, trajs, A, order, gen):
+    """One pass over recorded trajectories with their advantages A, in minibatches of PPO_BATCH taken
+    in `order`. Each rank takes its share of a minibatch; its loss is its part of Eq. (11)'s sum
+    (weights 1 / (B |tau_i|) over the whole minibatch), so the summed gradients are one process's."""
+    dev, stats = policy.device, []
+    steps = lambda xs, dtype=torch.float32: torch.as_tensor(np.concatenate(xs), dtype=dtype, device=dev)
+    policy.train()
+    for mb in np.array_split(order, len(order) // PPO_BATCH):
+        mine = share(list(mb))
+        batch = [trajs[i] for i in mine]
+        logits, is_act, _ = policy(batch)
+        with torch.no_grad():
+            ref_logp = F.log_softmax(ref(batch)[0][is_act], -1)
+        loss, s = ppo_loss(logits[is_act], steps([b["actions"] for b in batch], torch.long), steps([b["logp"] for b in batch]),
+                           steps([A[i] for i in mine]), ref_logp,
+                           steps([np.full(len(b["actions"]), 1 / (len(mb) * len(b["actions"]))) for b in batch]), gen)
+        opt.zero_grad()
+        loss.backward()
+        sync(policy, grads=True)
+        norm = torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
+        opt.step()
+        stats.append(dict(loss=total(loss.item()), grad_norm=float(norm), **s))
+    return stats
 
 
 # ============================================================================ loops
 class Progress:
     """A line every few seconds: done/total, metrics, throughput and ETA."""
 
-    def __init__(self, total, label, unit, every=3.0):
+    def __init__(self, total, label, unit, every=3.0, share=False):
+        label += f", rank 0 of {world()}" if share and world() > 1 else ""  # counting its share of the items
         self.total, self.label, self.unit, self.every = total, label, unit, every
         self.t0 = self.last = time.time()
 
@@ -1344,16 +1460,15 @@ class Progress:
         print(f"[{self.label}] {done}/{self.total}{shown} | {rate:.3g} {self.unit}/s | ETA {eta:.0f}s", flush=True)
 
 
-def parallel(fn, items, label, unit, **show):
-    """[fn(x) for x in items] in two processes (spawned: safe beside torch's threads), with progress
-    lines showing show's metrics of the results so far."""
-    import multiprocessing
-    out, progress = [], Progress(len(items), label, unit)
-    with multiprocessing.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
-        for x in pool.imap(fn, items, chunksize=4):
-            out.append(x)
-            progress.update(len(out), **{k: f(out) for k, f in show.items()})
-    return out
+def shared(fn, items, label, unit, everywhere=True, **show):
+    """[fn(x) for x in items], each rank doing its share, put together by gather; progress lines
+    (rank 0's share) show show's metrics of the results so far."""
+    mine, out = share(items), []
+    progress = Progress(len(mine), label, unit, share=True)
+    for x in mine:
+        out.append(fn(x))
+        progress.update(len(out), **{k: f(out) for k, f in show.items()})
+    return gather(out, everywhere)
 
 
 def source_key(first, last, *settings):
@@ -1364,7 +1479,10 @@ def source_key(first, last, *settings):
 
 
 def save_atomic(path, write):
-    """Write through a temporary file and rename: an interrupted run never leaves a torn file."""
+    """Write through a temporary file and rename: an interrupted run never leaves a torn file.
+    Rank 0 alone writes."""
+    if rank():
+        return
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "wb") as f:
@@ -1372,9 +1490,11 @@ def save_atomic(path, write):
     os.replace(tmp, path)
 
 
-def log_metrics(path, record):
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+def log_metrics(path, record, mode="a"):
+    if rank():
+        return
+    with open(path, mode) as f:
+        f.write(json.dumps(record) + "\n" if record else "")
 
 
 def finish(stage, summary, metrics_path=None):
@@ -1382,6 +1502,8 @@ def finish(stage, summary, metrics_path=None):
     summary = {"stage": stage, **summary}
     if metrics_path:
         log_metrics(metrics_path, summary)
+        if rank() == 0:  # (the others might read the metrics file half-written)
+            print(f"curves:     {learning_curves(os.path.dirname(metrics_path))}")
     print(json.dumps(summary))
     return summary
 
@@ -1427,13 +1549,14 @@ def stage_sft(cfg, device):
     torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same seed, the same policy
     policy = Policy(cfg.d_model, cfg.layers, cfg.heads).to(device)
     policy.encoder.load_state_dict(encoder.state_dict())
+    sync(policy)                                       # every rank starts from rank 0's weights
     demos = attach_features(policy, demos, cfg.delta)
     kept = np.mean(np.concatenate([d["keep"][1:].ravel() for d in demos]))
     print(f"policy: {sum(p.numel() for p in policy.trainable()):,} trainable parameters beside the frozen encoder's "
           f"{sum(p.numel() for p in policy.encoder.parameters()):,}; delta {cfg.delta} keeps {100 * kept:.0f} % of "
           f"visual tokens after the first frame")
     ck_path, metrics = os.path.join(cfg.out, "sft.pt"), os.path.join(cfg.out, "sft.jsonl")
-    open(metrics, "w").close()
+    log_metrics(metrics, None, "w")  # a fresh file
     untrained = evaluate(policy, cfg, "untrained")
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.sft_steps)  # linear decay
@@ -1443,19 +1566,22 @@ def stage_sft(cfg, device):
         for step in range(1, cfg.sft_steps + 1):
             policy.train()
             batch = [demos[i] for i in sampler(cfg.batch)]
-            logits, is_act, seen = policy(batch)
+            mine = share(batch, [len(d["actions"]) for d in batch])  # this rank's trajectories
+            logits, is_act, seen = policy(mine)
             targets = torch.zeros(is_act.shape, dtype=torch.long, device=device)
-            targets[is_act] = torch.as_tensor(np.concatenate([d["actions"] for d in batch]), device=device)
-            sees = torch.as_tensor(np.concatenate([d["sees"] for d in batch]), dtype=torch.float32, device=device)
+            targets[is_act] = torch.as_tensor(np.concatenate([d["actions"] for d in mine]), device=device)
+            sees = torch.as_tensor(np.concatenate([d["sees"] for d in mine]), dtype=torch.float32, device=device)
             loss = il_loss(logits, targets, is_act) + GROUND_W * F.binary_cross_entropy_with_logits(seen[is_act], sees)
+            loss = loss * len(targets[is_act]) / sum(len(d["actions"]) for d in batch)  # its share of the mean
             opt.zero_grad()
             loss.backward()
+            sync(policy, grads=True)
             torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
             opt.step()
             sched.step()
-            losses.append(loss.item())
-            tokens = int(is_act.shape[0] * is_act.shape[1])
-            log_metrics(metrics, dict(step=step, loss=loss.item(), tokens=tokens, lr=sched.get_last_lr()[0]))
+            losses.append(total(loss.item()))
+            tokens = int(total(is_act.shape[0] * is_act.shape[1]))
+            log_metrics(metrics, dict(step=step, loss=losses[-1], tokens=tokens, lr=sched.get_last_lr()[0]))
             progress.update(step, loss=np.mean(losses[-20:]))
     except KeyboardInterrupt:
         save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
@@ -1481,22 +1607,23 @@ def stage_rl(cfg, device):
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
     name = f"rl-{cfg.kernel}" + (f"-s{cfg.sigma:g}" if cfg.kernel == "timestep" else "") + ("-sparse" if cfg.reward == "sparse" else "")
     ck_path, metrics = os.path.join(cfg.out, name + ".pt"), os.path.join(cfg.out, name + ".jsonl")
-    open(metrics, "w").close()
+    log_metrics(metrics, None, "w")  # a fresh file
     t0 = time.time()
     before = evaluate(policy, cfg, "sft")
-    rng, gen = np.random.default_rng(cfg.seed + 1), torch.Generator().manual_seed(cfg.seed + 1)
+    rng, gen = np.random.default_rng(cfg.seed + 1), torch.Generator().manual_seed(cfg.seed + 1)  # alike on every rank
     buffer, ve = deque(maxlen=BUFFER), {k: {b: [0.0, 0] for b in ("all", "t<200", "t>=200")} for k in KERNELS}
     updates, evals = cfg.episodes // ROLLOUT_BATCH, []
     progress, u = Progress(updates, "rl", "updates"), 0
-
-    def steps(xs, dtype=torch.float32):  # per-trajectory arrays -> one tensor over all their steps
-        return torch.as_tensor(np.concatenate(xs), dtype=dtype, device=device)
     try:
         for u in range(1, updates + 1):
+            t_u = time.time()
             ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // cfg.group_size)
             seeds = [int(s) for s in np.repeat(ep, cfg.group_size)][:ROLLOUT_BATCH]
             seeds += [int(s) for s in ep[:ROLLOUT_BATCH - len(seeds)]]
-            trajs = rollout(policy, seeds, RL_STEPS, cfg.delta, gen, rows=ROLLOUT_BATCH, record=True)
+            mine = share(list(range(ROLLOUT_BATCH)))       # this rank's rollouts; then every rank has all
+            trajs = gather(rollout(policy, [seeds[i] for i in mine], [(cfg.seed, u, i) for i in mine], RL_STEPS, cfg.delta,
+                                   rows=ROLLOUT_BATCH, record=True))
+            t_rollout = time.time() - t_u
             for tr in trajs:
                 if cfg.reward == "sparse":  # the paper's REINFORCE++ row: 1/0 outcome reward
                     tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
@@ -1510,28 +1637,11 @@ def stage_rl(cfg, device):
             for k in KERNELS:
                 for b, e in ve_u[k].items():                              # running sums and counts
                     ve[k][b][0], ve[k][b][1] = ve[k][b][0] + e.sum(), ve[k][b][1] + len(e)
-            with torch.no_grad():
-                ref_logits, is_act, _ = ref(trajs)
-                ref_logp = F.log_softmax(ref_logits[is_act], -1)
-            lens = [len(tr["actions"]) for tr in trajs]
-            offs = np.r_[0, np.cumsum(lens)]
-            stats = []
-            policy.train()
-            for _ in range(cfg.ppo_epochs):
-                for mb in np.array_split(rng.permutation(len(trajs)), 4):   # 4 minibatches of 4
-                    batch = [trajs[i] for i in mb]
-                    logits, is_act, _ = policy(batch)
-                    loss, s = ppo_loss(logits[is_act], steps([b["actions"] for b in batch], torch.long),
-                                       steps([b["logp"] for b in batch]), steps([A[i] for i in mb]),
-                                       torch.cat([ref_logp[offs[i]:offs[i + 1]] for i in mb]),
-                                       steps([np.full(lens[i], 1 / (len(mb) * lens[i])) for i in mb]), gen)
-                    opt.zero_grad()
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
-                    opt.step()
-                    stats.append(dict(loss=loss.item(), **s))
+            stats = [s for _ in range(cfg.ppo_epochs) for s in ppo_update(policy, ref, opt, trajs, A, rng.permutation(len(trajs)), gen)]
+            wall = time.time() - t_u
             rec = dict(update=u, episodes=u * ROLLOUT_BATCH, sr=100 * float(np.mean([t["success"] for t in trajs])),
-                       ret=float(np.mean([t["rewards"].sum() for t in trajs])), steps=float(np.mean(lens)),
+                       ret=float(np.mean([t["rewards"].sum() for t in trajs])), steps=float(np.mean([len(t["actions"]) for t in trajs])),
+                       seconds=round(wall, 2), rollout_share=round(t_rollout / wall, 3),
                        **{"ve" + ("" if b == "all" else "_" + b): x for b, x in ve_mean[cfg.kernel].items()}, ve_by_kernel=ve_mean,
                        **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
             log_metrics(metrics, rec)
@@ -1549,7 +1659,7 @@ def stage_rl(cfg, device):
         label = "REINFORCE++ (sparse)" if cfg.kernel == "constant" else label + " sparse"
     print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + cfg.eval_episodes - 1}), SR / SPL in %:")
     table([("SFT", before), (label, after)])
-    by_kernel = {k: {b: float(total / n) if n else None for b, (total, n) in v.items()} for k, v in ve.items()}
+    by_kernel = {k: {b: float(s / n) if n else None for b, (s, n) in v.items()} for k, v in ve.items()}
     print("value error |G - V| of each kernel's baseline on the same buffers (trained with: *):")
     for k, v in by_kernel.items():
         print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()))
@@ -1595,23 +1705,157 @@ def draw_map(house, path, cat, px=20):
     return np.clip(img[::-1], 0, 255).astype(np.uint8)                           # y up
 
 
+# a 3 x 5 pixel font for the plots' labels: each glyph's rows, 3 bits each, top row first
+FONT = dict(zip("0123456789abcdefghijklmnopqrstuvwxyz.-%()=,/:<>+_ ", [
+    31599, 11415, 29671, 29647, 23497, 31183, 31215, 29330, 31727, 31695, 11245, 27566, 14627, 27502, 31143, 31140,
+    14699, 23533, 29847, 4714, 23469, 18727, 24557, 27501, 11114, 27556, 11123, 27565, 14478, 29842, 23407, 23402,
+    23549, 23213, 23186, 29351, 2, 448, 21157, 5265, 17556, 3640, 20, 4772, 1040, 5393, 17492, 1488, 7, 0]))
+COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)]
+
+
+def draw_text(img, x, y, text, colour=(0, 0, 0), s=2):
+    """Write text with its top-left corner at pixel (x, y), each font pixel s x s."""
+    for k, ch in enumerate(text.lower()):
+        for i in range(15):
+            if FONT.get(ch, 0) >> (14 - i) & 1:
+                r, c = y + s * (i // 3), x + s * (4 * k + i % 3)
+                img[r:r + s, c:c + s] = colour
+
+
+def plot(title, series, xlabel, w=420, h=300):
+    """One panel: series of (label, xs, ys, marker) as lines, or squares in the colour of the line
+    before (marker), axes spanning the data's range exactly, its ends and middle as ticks, a legend."""
+    img = np.full((h, w, 3), 255, np.uint8)
+    x0, x1, y0, y1 = 56, w - 12, 30, h - 34                    # the plot box, in pixels
+    xs, ys = np.concatenate([s[1] for s in series]).astype(float), np.concatenate([s[2] for s in series]).astype(float)
+    (xa, xb), (ya, yb) = (xs.min(), xs.max() + (xs.max() == xs.min())), (ys.min(), ys.max() + (ys.max() == ys.min()))
+    px = lambda x: x0 + (np.asarray(x, float) - xa) / (xb - xa) * (x1 - x0)
+    py = lambda y: y1 - (np.asarray(y, float) - ya) / (yb - ya) * (y1 - y0)
+    img[y0:y1 + 1, [x0, x1]] = img[[y0, y1], x0:x1 + 1] = 0
+    for v in (xa, (xa + xb) / 2, xb):
+        img[y1:y1 + 5, int(px(v))] = 0
+        draw_text(img, min(int(px(v)) - 4 * len(f"{v:.4g}"), w - 8 * len(f"{v:.4g}")), y1 + 8, f"{v:.4g}")
+    for v in (ya, (ya + yb) / 2, yb):
+        img[int(py(v)), x0 - 5:x0] = 0
+        draw_text(img, x0 - 8 - 8 * len(f"{v:.3g}"), int(py(v)) - 5, f"{v:.3g}")
+    draw_text(img, x0, 8, title)
+    draw_text(img, (x0 + x1) // 2 - 4 * len(xlabel), h - 13, xlabel)
+    lines = -1
+    for k, (label, sx, sy, marker) in enumerate(series):
+        lines += not marker
+        c, (u, v), ly = COLOURS[lines % len(COLOURS)], (px(sx), py(sy)), y0 + 8 + 14 * k
+        if marker:
+            for a, b in zip(u.astype(int), v.astype(int)):
+                img[b - 3:b + 4, a - 3:a + 4] = c
+            img[ly + 1:ly + 8, x0 + 11:x0 + 18] = c
+        else:  # a line through the points, a dot every pixel along each segment
+            n = np.maximum(np.abs(np.diff(u)), np.abs(np.diff(v))).astype(int) + 1
+            a = np.concatenate([np.linspace(p, q, m) for p, q, m in zip(u[:-1], u[1:], n)] or [u])
+            b = np.concatenate([np.linspace(p, q, m) for p, q, m in zip(v[:-1], v[1:], n)] or [v])
+            for r in (-1, 0, 1):
+                img[np.clip(b.round().astype(int) + r, y0, y1), a.round().astype(int)] = c
+            draw_text(img, x0 + 10, ly, "-", c)
+        draw_text(img, x0 + 26, ly, label, c)
+    return img
+
+
+def binned(xs, ys, k):
+    """Means of consecutive blocks of k points (the last may be shorter): a readable curve of noisy data."""
+    cut = np.arange(0, len(xs), k)
+    return np.add.reduceat(xs, cut) / np.diff(np.r_[cut, len(xs)]), np.add.reduceat(ys, cut) / np.diff(np.r_[cut, len(xs)])
+
+
+def learning_curves(out):
+    """curves.png from the run folder's metrics: imitation loss by step; per RL run, rollout SR
+    (lines) and held-out SR (squares) by episode; the three kernels' value error by update."""
+    def read(f):  # the file's records; a line torn by a kill is skipped
+        recs = []
+        for line in open(os.path.join(out, f)):
+            try:
+                recs.append(json.loads(line))
+            except ValueError:
+                pass
+        return recs
+    panels = []
+    if os.path.exists(os.path.join(out, "sft.jsonl")):
+        recs = [r for r in read("sft.jsonl") if "step" in r]
+        if recs:
+            panels.append(plot("imitation loss", [("loss", *binned(np.array([r["step"] for r in recs], float),
+                                                                       np.array([r["loss"] for r in recs]), 50), False)], "step"))
+    runs = sorted(f for f in os.listdir(out) if f.startswith("rl-") and f.endswith(".jsonl"))
+    sr, ve = [], []
+    for f in runs:
+        recs = read(f)
+        ups = [r for r in recs if "update" in r]
+        if not ups:
+            continue
+        name = f[3:-6]
+        sr.append((name + " rollout", *binned(np.array([r["episodes"] for r in ups], float), np.array([r["sr"] for r in ups]), 25), False))
+        end = [r for r in recs if r.get("stage") == "rl"]
+        if end:
+            held = [(0, end[0]["before"]["sr"])] + [(e["update"] * ROLLOUT_BATCH, e["sr"]) for e in end[0]["evals"]]
+            sr.append((name + " held-out", *np.array(held + [(end[0]["episodes"], end[0]["after"]["sr"])]).T, True))
+        if not ve or name.startswith("timestep"):  # the default kernel's run, where present
+            ve, ve_run = [(k, *binned(np.array([r["update"] for r in ups], float), np.array([r["ve_by_kernel"][k]["all"] for r in ups]), 10),
+                           False) for k in KERNELS], name
+    if sr:
+        panels += [plot("rl: success rate %", sr, "episodes"), plot(f"value error, {ve_run} buffers", ve, "update")]
+    if not panels:
+        return None
+    path = os.path.join(out, "curves.png")
+    write_png(path, np.concatenate(panels, 1))
+    return path
+
+
+def walk(seed, actions):
+    """Replay actions in episode seed: the frames seen before each action and the positions walked."""
+    env = NavEnv()
+    obs, _ = env.reset(seed)
+    frames, path = [obs["rgb"]], [env.body.pos]
+    for a in actions:
+        obs, *_ = env.step(int(a))
+        frames.append(obs["rgb"])
+        path.append(env.body.pos)
+    return frames[:len(actions)], path
+
+
 def stage_show(cfg, device):
+    """Pictures of episode cfg.seed: the map with the demonstrator's walk and, when the run folder
+    holds a checkpoint (the newest RL one, else sft.pt), the trained policy's beside it; what each
+    saw; and the learning curves of the folder's metrics."""
     d = demonstrate(cfg.seed)
     h, _, category, *_ = episode(cfg.seed)
-    frames, steps = d["frames"], len(d["actions"])
-    pick = np.linspace(0, len(frames) - 1, min(16, len(frames))).round().astype(int)
-    tiles = [np.pad(frames[i].repeat(3, 0).repeat(3, 1), ((2, 2), (2, 2), (0, 0)), constant_values=255) for i in pick]
-    tiles += [np.full_like(tiles[0], 255)] * (-len(tiles) % 4)
-    strip = np.concatenate([np.concatenate(tiles[k:k + 4], 1) for k in range(0, len(tiles), 4)], 0)
-    map_path, view_path = os.path.join(cfg.out, f"show-{cfg.seed}-map.png"), os.path.join(cfg.out, f"show-{cfg.seed}-views.png")
-    write_png(map_path, draw_map(h, d["path"], category))
-    write_png(view_path, strip)
-    print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house ({', '.join(h.types)})")
-    print(f"demonstrator: {'success' if d['success'] else 'failure'} in {steps} steps, SPL {d['spl']:.2f}, "
+    maps, strips, walkers = [draw_map(h, d["path"], category)], [d["frames"]], ["demonstrator"]
+    print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house ({', '.join(h.types)}); "
           f"oracle horizon {d['oracle']} ({horizon_bin(d['oracle'])})")
-    print(f"top-down map:  {map_path}\nagent's views: {view_path} ({len(pick)} of {len(frames)} frames, left to right, top to bottom)")
-    return finish("show", dict(seed=cfg.seed, category=category, success=d["success"], steps=steps,
-                               spl=d["spl"], oracle_horizon=d["oracle"], map=map_path, views=view_path))
+    print(f"demonstrator: {'success' if d['success'] else 'failure'} in {len(d['actions'])} steps, SPL {d['spl']:.2f}")
+    rl = sorted((os.path.join(cfg.out, f) for f in os.listdir(cfg.out) if f.startswith("rl-") and f.endswith(".pt")), key=os.path.getmtime)
+    ck = rl[-1] if rl else os.path.join(cfg.out, "sft.pt")
+    summary = dict(seed=cfg.seed, category=category, success=d["success"], steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
+    if os.path.exists(ck):
+        policy = load_checkpoint(ck, device, "")[0]
+        ep = rollout(policy, [cfg.seed], [(cfg.seed, cfg.seed)], EVAL_STEPS, cfg.delta, rows=1)[0]
+        frames, path = walk(cfg.seed, ep["actions"])
+        maps, walkers = maps + [draw_map(h, path, category)], walkers + [os.path.basename(ck)]
+        strips.append(np.stack(frames))
+        print(f"policy {ck}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps, SPL {ep['spl']:.2f}")
+        summary.update(policy=ck, policy_success=bool(ep["success"]), policy_steps=int(ep["steps"]))
+    gap = np.full((maps[0].shape[0], 12, 3), 255, np.uint8)
+    summary["map"] = os.path.join(cfg.out, f"show-{cfg.seed}-map.png")
+    write_png(summary["map"], np.concatenate(sum([[m, gap] for m in maps], [])[:-1], 1))
+    for name, frames in zip(walkers, strips):
+        pick = np.linspace(0, len(frames) - 1, min(16, len(frames))).round().astype(int)
+        tiles = [np.pad(frames[i].repeat(3, 0).repeat(3, 1), ((2, 2), (2, 2), (0, 0)), constant_values=255) for i in pick]
+        tiles += [np.full_like(tiles[0], 255)] * (-len(tiles) % 4)
+        key = "views" if name == "demonstrator" else "policy_views"
+        summary[key] = os.path.join(cfg.out, f"show-{cfg.seed}-{key.replace('_', '-')}.png")
+        write_png(summary[key], np.concatenate([np.concatenate(tiles[k:k + 4], 1) for k in range(0, len(tiles), 4)], 0))
+    summary["curves"] = learning_curves(cfg.out)
+    print(f"top-down map ({' | '.join(walkers)}): {summary['map']}")
+    print("what they saw (16 frames, left to right, top to bottom): " + ", ".join(summary[k] for k in ("views", "policy_views") if k in summary))
+    if summary["curves"]:
+        print(f"learning curves: {summary['curves']}")
+    return finish("show", summary)
 
 
 def stage_bench(cfg, device):
@@ -1630,14 +1874,7 @@ def stage_bench(cfg, device):
     ck = os.path.join(cfg.out, "sft.pt")
     policy = load_checkpoint(ck, device, "")[0] if os.path.exists(ck) else Policy(cfg.d_model, cfg.layers, cfg.heads).to(device)
     policy.eval()
-    env.reset(TRAIN_SEEDS + 1)
-    frames = []
-    for _ in range(401):
-        frames.append(env.rgb)
-        if env.steps < 499:
-            env.step(int(moves[rng.integers(4)]))
-    frames = np.stack(frames)
-    turns = (50, 100, 200, 400)
+    frames, turns = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=401)])[0]), (50, 100, 200, 400)
 
     def cached_ms(delta, repeats=3):  # median of the 10 steps up to each turn count, over 3 rollouts
         live, ms = torch.ones(1, dtype=torch.bool, device=device), np.zeros((repeats, 401))
@@ -1686,6 +1923,86 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def cores():
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def start_rank(device, r, n, url="env://"):
+    """Join the process group: gloo on CPU, nccl on CUDA (one GPU a rank); rank 0 alone prints."""
+    if device.type == "cuda":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", r)) % torch.cuda.device_count())
+    dist.init_process_group("nccl" if device.type == "cuda" else "gloo", init_method=url, rank=r, world_size=n)
+    torch.set_num_threads(max(1, cores() // n))
+    if r:
+        sys.stdout = sys.stderr = open(os.devnull, "w")
+
+
+def _rank_main(r, n, port, device, fn, args, q):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches a rank once, from launch, as SIGTERM
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        start_rank(device, r, n, f"tcp://127.0.0.1:{port}")
+        q.put((r, True, fn(*args)))
+    except SystemExit as e:        # the code's own one-line error, or an interrupted run's notice
+        q.put((r, False, e.code if isinstance(e.code, str) else f"error: rank {r} exited with code {e.code}"))
+    except KeyboardInterrupt:
+        q.put((r, False, "\ninterrupted"))
+    except Exception as e:
+        q.put((r, False, f"error: rank {r} failed: {type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"))
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def launch(fn, n, *args, device=torch.device("cpu")):
+    """fn(*args) on n local processes joined by torch.distributed, each with its share of the cores;
+    returns every rank's result. A rank that fails ends them all with one line (exit 1), never a
+    hang; on Ctrl-C every rank saves what it has before the run ends."""
+    import multiprocessing
+    import socket
+    with socket.socket() as s:  # a free port on localhost for the rendezvous
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = multiprocessing.get_context("spawn")
+    q, done, failed = ctx.SimpleQueue(), {}, []
+    procs = [ctx.Process(target=_rank_main, args=(r, n, port, device, fn, args, q)) for r in range(n)]
+    for p in procs:
+        p.start()
+
+    def drain():  # every rank sends one message: (rank, ok, its result or its one-line error)
+        while not q.empty():
+            r, ok, value = q.get()
+            done[r] = (ok, value)
+        return sorted((r, v) for r, (ok, v) in done.items() if not ok)
+    try:
+        while len(done) < n and not failed:
+            failed = drain()
+            dead = [r for r, p in enumerate(procs) if p.exitcode not in (None, 0) and r not in done]
+            if dead and q.empty() and not failed:  # killed without a word (out of memory, a signal)
+                failed = [(dead[0], f"error: rank {dead[0]} died (exit code {procs[dead[0]].exitcode})")]
+            time.sleep(0.02)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: pass it on, and let each rank save what it has
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.join(30)
+        failed = drain() or [(0, "\ninterrupted")]
+    for p in procs:  # after a failure the rest stop at once: checkpoints are whole or not written
+        if failed:
+            p.kill()
+        p.join()
+    if failed:
+        sys.exit(failed[0][1])
+    return [done[r][1] for r in range(n)]
+
+
+def run_stage(cfg, device):
+    try:
+        return {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}[cfg.stage](cfg, device)
+    except KeyboardInterrupt:  # outside a training loop (which saves its checkpoint itself)
+        sys.exit("\ninterrupted: what was finished is saved (caches and checkpoints are written whole or not at all)")
+
+
 def main(argv=None):
     cfg = parse_args(argv)
     device = pick_device(cfg.device)
@@ -1698,10 +2015,18 @@ def main(argv=None):
     if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (see the stages)
         signal.signal(signal.SIGINT, _interrupt)
         signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        return {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}[cfg.stage](cfg, device)
-    except KeyboardInterrupt:  # outside a training loop (which saves its checkpoint itself)
-        sys.exit("\ninterrupted: what was finished is saved (caches and checkpoints are written whole or not at all)")
+    if "WORLD_SIZE" in os.environ:  # started by torchrun, one process a rank
+        if not 1 <= int(os.environ["WORLD_SIZE"]) <= min(PPO_BATCH, cfg.batch):
+            sys.exit(f"error: {os.environ['WORLD_SIZE']} ranks; an update splits {PPO_BATCH} trajectories, so at most that many")
+        start_rank(device, int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]))
+        try:
+            return run_stage(cfg, device)
+        finally:
+            dist.destroy_process_group()
+    n = min(cfg.ranks or (torch.cuda.device_count() if device.type == "cuda" else cores()), PPO_BATCH, cfg.batch)
+    if cfg.stage in ("sft", "rl") and n > 1:
+        return launch(run_stage, n, cfg, device, device=device)[0]
+    return run_stage(cfg, device)
 
 
 if __name__ == "__main__":

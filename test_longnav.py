@@ -1,6 +1,7 @@
 """Tests for longnav.py: each states a claim of the paper or of the design and checks it against an
 independent expectation (hand-built layouts, pymunk's own queries, reference estimators written
 here from their definitions in shared/REFERENCE.md), never against the function under test."""
+import copy
 import json
 import math
 import os
@@ -498,9 +499,9 @@ def _onepass_logp(pol, eps):
 @pytest.mark.parametrize("delta", [0.995, 1.0])
 def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
     pol = _walker()
-    eps = [L.rollout(pol, [1_000_500 + i], n, delta, torch.Generator().manual_seed(i), record=True)[0]
+    eps = [L.rollout(pol, [1_000_500 + i], [i], n, delta, record=True)[0]
            for i, n in enumerate([9, 31, 40])]
-    batch = L.rollout(pol, [1_000_500 + i for i in range(6)], 40, delta, torch.Generator().manual_seed(9), rows=3, record=True)
+    batch = L.rollout(pol, [1_000_500 + i for i in range(6)], range(6), 40, delta, rows=3, record=True)
     for group in (eps, batch):
         assert len({len(e["actions"]) for e in group}) >= 2                   # ragged
         rec = torch.as_tensor(np.concatenate([e["logp"] for e in group])).float()
@@ -509,11 +510,23 @@ def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
     assert (kept.all() if delta == 1.0 else kept.mean() < 0.9)
 
 
+def test_the_padded_pass_for_gpus_gives_the_per_episode_logits():
+    """On CUDA a minibatch is one padded, masked pass; on a CPU one causal pass per episode. Both
+    must read the same logits at every action token of a ragged batch."""
+    pol = _walker(4)
+    eps = L.rollout(pol, [1_000_520 + i for i in range(5)], range(5), 35, L.Config().delta, rows=5, record=True)
+    assert len({len(e["actions"]) for e in eps}) >= 3
+    with torch.no_grad():
+        (a, ia, sa), (b, ib, sb) = pol(eps, padded=False), pol(eps, padded=True)
+    assert torch.equal(ia, ib)
+    assert (a[ia] - b[ib]).abs().max() < 1e-5 and (sa[ia] - sb[ib]).abs().max() < 1e-5
+
+
 def test_recorded_features_are_the_encoders_features_of_the_replayed_frames():
     """PPO reuses what the rollout computed: replaying the recorded actions in a fresh environment
     renders the same frames, and the frozen encoder gives them exactly the recorded features."""
     pol = _walker(3)
-    eps = L.rollout(pol, [1_000_510, 1_000_511, 1_000_512], 30, L.Config().delta, torch.Generator().manual_seed(1), rows=2, record=True)
+    eps = L.rollout(pol, [1_000_510, 1_000_511, 1_000_512], [1, 2, 3], 30, L.Config().delta, rows=2, record=True)
     for ep in eps:
         env = L.NavEnv(30)
         frames = [env.reset(ep["seed"])[0]["rgb"]]
@@ -563,7 +576,7 @@ def test_a_future_frame_never_changes_an_earlier_mask():
 
 def test_pruned_tokens_have_no_influence_on_any_output():
     pol = _walker(1, stop=-8.0)
-    ep = L.rollout(pol, [1_000_602], 40, L.Config().delta, torch.Generator().manual_seed(0), record=True)[0]
+    ep = L.rollout(pol, [1_000_602], [0], 40, L.Config().delta, record=True)[0]
     assert not ep["keep"].all()
     scribbled = dict(ep, feats=ep["feats"].copy())
     rng = np.random.default_rng(0)
@@ -592,7 +605,7 @@ def test_rope_scores_depend_only_on_how_many_steps_apart():
 # ---------------------------------------------------------------------------- imitation
 def test_il_loss_counts_only_action_positions():
     pol = _walker(2)
-    eps = L.rollout(pol, [1_000_700, 1_000_701], 20, L.Config().delta, torch.Generator().manual_seed(0), record=True)
+    eps = L.rollout(pol, [1_000_700, 1_000_701], [0, 1], 20, L.Config().delta, record=True)
     logits, is_act, _ = pol(eps)
     targets = torch.zeros(is_act.shape, dtype=torch.long)
     targets[is_act] = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
@@ -885,7 +898,7 @@ def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
 
 # ---------------------------------------------------------------------------- stages and CLI
 TINY = ["--demos", "6", "--sft-steps", "25", "--batch", "3", "--eval-episodes", "4", "--seed", "3", "--views", "300",
-        "--pretrain-steps", "30"]
+        "--pretrain-steps", "30", "--ranks", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -917,7 +930,7 @@ def _encoder_weights(path, prefix="encoder."):
 def test_tiny_rl_run(sft_run):
     out, sft = sft_run
     assert set(sft["encoder_accuracy"]) == {"object", "wall"} and 0 < sft["pretrain_seconds"] < sft["seconds"]
-    summary = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "4", "--ppo-epochs", "1"])
+    summary = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "4", "--ppo-epochs", "1", "--ranks", "1"])
     assert summary["episodes"] == 16 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
     assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)        # every kernel, on the same buffers
     assert summary["value_error"] == summary["value_error_by_kernel"]["timestep"]
@@ -952,6 +965,83 @@ def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(sft_ru
     torch.save(ck, tmp_path / "sft.pt")
     with pytest.raises(SystemExit, match="vision encoder in .* is not the one its policy learned on.*--stage sft"):
         L.main(["--stage", "rl", "--out", str(tmp_path)])
+
+
+# ---------------------------------------------------------------------------- ranks (torch.distributed, gloo, localhost)
+def _hapo_update():
+    """Rank-side: this rank's share of 16 short rollouts (4 groups of 4), gathered; HAPO advantages;
+    one PPO pass with SGD. Returns (advantages, gradient norm of each minibatch, parameters after)."""
+    pol = _walker(5)
+    ref, opt = copy.deepcopy(pol).requires_grad_(False), torch.optim.SGD(pol.trainable(), lr=0.05)
+    seeds, mine = [1_000_800 + i // 4 for i in range(16)], L.share(list(range(16)))
+    trajs = L.gather(L.rollout(pol, [seeds[i] for i in mine], [(7, i) for i in mine], 40, 0.995, record=True))
+    A = L.hapo_advantages([t["rewards"] for t in trajs], [t["seed"] for t in trajs], 16)[0]
+    stats = L.ppo_update(pol, ref, opt, trajs, A, np.random.default_rng(0).permutation(16), torch.Generator().manual_seed(0))
+    return [a.tolist() for a in A], [s["grad_norm"] for s in stats], torch.cat([p.detach().ravel() for p in pol.trainable()]).numpy()
+
+
+def test_shares_cover_every_item_once_and_balanced_shares_balance(monkeypatch):
+    items, sizes = list(range(11)), [9, 1, 7, 3, 3, 8, 2, 5, 5, 1, 6]
+    for n in (1, 2, 3, 4):
+        monkeypatch.setattr(L, "world", lambda: n)
+        cont, bal = [], []
+        for r in range(n):
+            monkeypatch.setattr(L, "rank", lambda: r)
+            cont.append(L.share(items))
+            bal.append(L.share(items, sizes))
+        assert sum(cont, []) == items and sorted(sum(bal, [])) == items      # each item once, in rank order
+        assert max(len(c) for c in cont) - min(len(c) for c in cont) <= 1
+        loads = [sum(sizes[i] for i in b) for b in bal]
+        assert max(loads) - min(loads) <= max(sizes)                       # no rank waits long on another
+    assert [sum(sizes[i] for i in b) for b in bal] == [13, 13, 12, 12]     # 4 ranks: greedy, largest first
+
+
+def test_two_ranks_make_the_same_update_as_one_process():
+    """Each rank rolls out and trains on its share; gathered buffers, summed gradients and the
+    minibatch-wide ClipCov make the update one process's over the same 16 trajectories."""
+    A1, norms1, params1 = _hapo_update()
+    ranks = L.launch(_hapo_update, 2)
+    assert ranks[0][0] == ranks[1][0]                                       # the same advantages on every rank
+    for a, b in zip(A1, ranks[0][0]):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    np.testing.assert_allclose(ranks[0][1], norms1, rtol=1e-5)             # the same gradients ...
+    assert np.array_equal(ranks[0][2], ranks[1][2])                        # ... so identical ranks
+    np.testing.assert_allclose(ranks[0][2], params1, atol=1e-5)
+
+
+def _evaluated(seeds):
+    pol = _walker(2)
+    mine = L.share(seeds)
+    eps = L.gather(L.rollout(pol, mine, [(0, s) for s in mine], 60, 0.995, rows=4))
+    return [(e["seed"], e["actions"].tolist(), e["success"], e["spl"]) for e in eps]
+
+
+def test_evaluation_with_two_ranks_gives_the_same_episodes():
+    """Sampling is keyed by episode, so the same held-out episodes come out whatever rank and row
+    they ran in."""
+    seeds = list(range(10))
+    assert L.launch(_evaluated, 2, seeds)[0] == _evaluated(seeds)
+
+
+def _failing_rl(out):
+    real = L.rollout
+    def rollout(*a, **k):  # rank 1 breaks in its second training update
+        if L.rank() == 1 and a[3] == L.RL_STEPS and a[2][0][1] == 2:
+            raise RuntimeError("simulated failure\nsecond line")
+        return real(*a, **k)
+    L.rollout = rollout
+    return L.run_stage(L.parse_args(["--stage", "rl", "--out", out, "--episodes", "64", "--eval-episodes", "2"]), torch.device("cpu"))
+
+
+def test_a_failing_rank_ends_the_run_with_one_line_and_keeps_the_checkpoint(sft_run, tmp_path):
+    out, _ = sft_run
+    sft = open(os.path.join(out, "sft.pt"), "rb").read()
+    (tmp_path / "sft.pt").write_bytes(sft)
+    with pytest.raises(SystemExit) as e:
+        L.launch(_failing_rl, 2, str(tmp_path))
+    assert e.value.code == "error: rank 1 failed: RuntimeError: second line"
+    assert (tmp_path / "sft.pt").read_bytes() == sft                        # the last good checkpoint survives
+    assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
 
 
 def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
@@ -999,7 +1089,47 @@ def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
     assert np.all(m[int(y), int(x)] == 0)                                    # the start: a black disc
     tiles = min(16, s["steps"])
     assert v.shape == (-(-tiles // 4) * (L.IMG_H * 3 + 4), 4 * (L.IMG_W * 3 + 4), 3)
-    assert s["success"] and s["steps"] > 0
+    assert s["success"] and s["steps"] > 0 and "policy" not in s and s["curves"] is None
+
+
+def test_show_with_a_checkpoint_draws_the_policys_walk_beside_the_demonstrators(sft_run, tmp_path):
+    out, _ = sft_run
+    (tmp_path / "sft.pt").write_bytes(open(os.path.join(out, "sft.pt"), "rb").read())
+    s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path)])
+    house, *_, start, _ = L.episode(3)
+    W, H = house.size
+    m = _read_png(s["map"])[2]
+    assert m.shape == (H * 20, 2 * W * 20 + 12, 3) and s["policy"].endswith("sft.pt")
+    x, y = start[0] * 20 + W * 20 + 12, (H - start[1]) * 20                  # its start, on the right map
+    assert np.all(m[int(y), int(x)] == 0)
+    ep = L.rollout(L.load_checkpoint(s["policy"], "cpu", "")[0], [3], [(3, 3)], L.EVAL_STEPS, L.Config().delta, rows=1)[0]
+    frames, path = L.walk(3, ep["actions"])                                   # the same walk, replayed
+    assert s["policy_steps"] == len(ep["actions"]) == len(frames) and len(path) == len(frames) + 1
+    xe, ye = path[-1]
+    assert np.all(m[int((H - ye) * 20), int(xe * 20 + W * 20 + 12)] == 255)  # where it ended: a white disc
+    v = _read_png(s["policy_views"])[2]
+    assert v.shape[1] == 4 * (L.IMG_W * 3 + 4)
+
+
+def test_learning_curves_put_the_curve_where_its_data_say(tmp_path):
+    """The imitation-loss curve of a metrics file: found in the decoded PNG, each point of its
+    50-step means sits inside the plot frame (also found in the picture) where the data put it."""
+    assert L.learning_curves(str(tmp_path)) is None                        # no metrics: no picture
+    steps = np.arange(1, 501)
+    loss = 3 - 2 * steps / 500 + 0.2 * np.sin(steps / 7)
+    with open(tmp_path / "sft.jsonl", "w") as f:
+        f.writelines(json.dumps(dict(step=int(s), loss=float(v))) + "\n" for s, v in zip(steps, loss))
+    img = _read_png(L.learning_curves(str(tmp_path)))[2].astype(int)
+    black = np.all(img == 0, -1)
+    cols, rows = np.flatnonzero(black.sum(0) > img.shape[0] / 2), np.flatnonzero(black.sum(1) > img.shape[1] / 2)
+    (x0, x1), (y0, y1) = (cols.min(), cols.max()), (rows.min(), rows.max())
+    mx, my = steps.reshape(10, 50).mean(1), loss.reshape(10, 50).mean(1)
+    px = x0 + (mx - mx.min()) / (mx.max() - mx.min()) * (x1 - x0)
+    py = y1 - (my - my.min()) / (my.max() - my.min()) * (y1 - y0)
+    curve = np.all(img == L.COLOURS[0], -1)
+    for x, y in zip(px.round().astype(int), py.round().astype(int)):
+        assert curve[y - 1:y + 2, x].any(), (x, y)
+    assert curve[:, x0 + 1:x1].sum() > 2 * (x1 - x0)                      # a line, not just points
 
 
 def test_png_writer_round_trips():
