@@ -546,7 +546,7 @@ def render(body, house):
     t = np.where((t_out >= t_in) & (t_out > 0), np.maximum(t_in, 0), np.inf)
     # the walls' rounded ends: discs of radius WALL_R, the nearer of a ray's two crossings
     ex, ey = ends[0] - x, ends[1] - y
-    jambs = np.nonzero((ex * edges[0, 0] + ey * edges[0, 1] < WALL_R) & (ex * edges[1, 0] + ey * edges[1, 1] < WALL_R))[0]
+    jambs = np.nonzero(np.all([ex * e[0] + ey * e[1] < WALL_R for e in edges], 0))[0]   # a disc within reach
     ex, ey = ex[jambs], ey[jambs]
     b = d[:, :1] * ex + d[:, 1:] * ey                                         # (W, ends)
     q = b * b - (ex * ex + ey * ey - WALL_R ** 2)
@@ -1124,7 +1124,7 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
     cache, pruner = policy.new_cache(B, max_steps), Pruner(B, delta, max_steps, dev)
     frames = np.zeros((B, IMG_H, IMG_W, 3), np.uint8)
     prev, t, cat = (torch.zeros(B, dtype=torch.long, device=dev) for _ in range(3))
-    progress = Progress(len(seeds), label, "episodes", share=True) if label else None
+    progress = Progress(len(seeds), label, "episodes", per_rank=True) if label else None
 
     def start(r):
         cur[r] = None
@@ -1226,16 +1226,15 @@ def make_demos(cfg):
     except Exception as e:  # a torn or foreign file: make it again
         print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
     demos = shared(demonstrate, seeds, "demos", "demos", everywhere=False, success=lambda ds: 100 * np.mean([d["success"] for d in ds]))
-    if rank() == 0:  # which writes the cache every rank then reads
+    if rank() == 0:  # which writes the cache the other ranks then read
         lengths = np.array([len(d["actions"]) for d in demos])
         save_atomic(path, lambda f: np.savez(f, lengths=lengths, cats=np.array([d["cat"] for d in demos]),
                                              **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}))
         print(f"demonstrator: {100 * np.mean([d['success'] for d in demos]):.1f} % success, "
               f"{lengths.mean():.0f} steps on average; cached in {path}")
-    demos = None  # (its frames freed before every rank loads the cache)
     if world() > 1:
         dist.barrier()
-    return load()
+    return [dict({k: d[k] for k in DEMO_ARRAYS}, cat=d["cat"]) for d in demos] if rank() == 0 else load()
 
 
 class LengthSampler:
@@ -1445,8 +1444,8 @@ def ppo_update(policy, ref, opt, trajs, A, order, gen):
 class Progress:
     """A line every few seconds: done/total, metrics, throughput and ETA."""
 
-    def __init__(self, total, label, unit, every=3.0, share=False):
-        label += f", rank 0 of {world()}" if share and world() > 1 else ""  # counting its share of the items
+    def __init__(self, total, label, unit, every=3.0, per_rank=False):
+        label += f", rank 0 of {world()}" if per_rank and world() > 1 else ""  # counting rank 0's share
         self.total, self.label, self.unit, self.every = total, label, unit, every
         self.t0 = self.last = time.time()
 
@@ -1464,7 +1463,7 @@ def shared(fn, items, label, unit, everywhere=True, **show):
     """[fn(x) for x in items], each rank doing its share, put together by gather; progress lines
     (rank 0's share) show show's metrics of the results so far."""
     mine, out = share(items), []
-    progress = Progress(len(mine), label, unit, share=True)
+    progress = Progress(len(mine), label, unit, per_rank=True)
     for x in mine:
         out.append(fn(x))
         progress.update(len(out), **{k: f(out) for k, f in show.items()})
@@ -1572,7 +1571,7 @@ def stage_sft(cfg, device):
             targets[is_act] = torch.as_tensor(np.concatenate([d["actions"] for d in mine]), device=device)
             sees = torch.as_tensor(np.concatenate([d["sees"] for d in mine]), dtype=torch.float32, device=device)
             loss = il_loss(logits, targets, is_act) + GROUND_W * F.binary_cross_entropy_with_logits(seen[is_act], sees)
-            loss = loss * len(targets[is_act]) / sum(len(d["actions"]) for d in batch)  # its share of the mean
+            loss = loss * sum(len(d["actions"]) for d in mine) / sum(len(d["actions"]) for d in batch)  # its share of the mean
             opt.zero_grad()
             loss.backward()
             sync(policy, grads=True)
@@ -1762,7 +1761,8 @@ def plot(title, series, xlabel, w=420, h=300):
 def binned(xs, ys, k):
     """Means of consecutive blocks of k points (the last may be shorter): a readable curve of noisy data."""
     cut = np.arange(0, len(xs), k)
-    return np.add.reduceat(xs, cut) / np.diff(np.r_[cut, len(xs)]), np.add.reduceat(ys, cut) / np.diff(np.r_[cut, len(xs)])
+    n = np.diff(np.r_[cut, len(xs)])
+    return np.add.reduceat(xs, cut) / n, np.add.reduceat(ys, cut) / n
 
 
 def learning_curves(out):
