@@ -19,6 +19,7 @@ demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, loops, CLI. 
 to the paper's numbered equations.
 """
 import argparse
+import contextlib
 import copy
 import dataclasses
 import hashlib
@@ -43,7 +44,7 @@ import torch.nn.functional as F
 
 # ============================================================================ config
 STAGES = ("show", "bench", "sft", "rl")
-KERNELS = ("constant", "trajectory", "timestep")
+KERNELS = ("constant", "trajectory", "timestep", "distance")
 
 
 def _opt(default, help, choices=None, lo=None, hi=None):
@@ -69,8 +70,9 @@ class Config:
     sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for stop bias) or random", ("uniform", "random"))
     # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
     episodes: int = _opt(4000, "RL training episodes (the paper's budget)", lo=16)
-    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group) or timestep", KERNELS)
-    sigma: float = _opt(30.0, "bandwidth of the timestep kernel, in steps (Eq. 9)", lo=1e-3)
+    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group), timestep (steps taken) "
+                                   "or distance (steps still to walk: the goal's geodesic distance / 0.25 m)", KERNELS)
+    sigma: float = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. 9)", lo=1e-3)
     gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
     group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group)", lo=1, hi=16)
     reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success (REINFORCE++ row)", ("dense", "sparse"))
@@ -1192,12 +1194,13 @@ def evaluate(policy, cfg, label):
 
 def table(rows):
     """Print rows of (name, summary) in the shape of the paper's Table (multi-turn)."""
+    n = rows[0][1]
+    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + n['episodes'] - 1}), SR / SPL in %:")
     head = f"{'':<22}{'Overall':>14}{'<50':>14}{'50-200':>14}{'>200':>14}"
     lines = [head, f"{'':<22}" + "      SR   SPL" * 4]
     for name, m in rows:
         cells = [m] + [m["bins"][b] for b in ("<50", "50-200", ">200")]
         lines.append(f"{name:<22}" + "".join(f"  {c['sr']:6.1f}{c['spl']:6.1f}" for c in cells))
-    n = rows[0][1]
     lines.append(f"{'episodes':<22}" + "".join(f"{c['episodes']:>14}" for c in [n] + [n["bins"][b] for b in ("<50", "50-200", ">200")]))
     print("\n".join(lines))
 
@@ -1302,11 +1305,12 @@ def discounted_returns(r, gamma):
 
 
 def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma=0.95, loo=True,
-                    outcome=False, norm="batch"):
+                    outcome=False, norm="batch", dists=None):
     """Horizon-adaptive advantages (Eq. 3, 4, 9, 11) for the last n_new trajectories of a buffer.
 
     The baseline V(s_t^i) is a kernel regression of returns over the buffer (Eq. 4): the feature f
-    of a step is a discrete bin (its time step t for the Gaussian `timestep` kernel, Eq. 9; its
+    of a step is a discrete bin (for the Gaussian kernels, Eq. 9, its time step t, `timestep`, or the
+    steps still to walk, round(d_t / STEP_M) from the geodesic distances `dists`, `distance`; its
     episode for the `trajectory` kernel, GRPO's group; one bin for `constant`, sigma = inf), so the
     sums over (j, t') collapse into per-bin totals S and counts N, and leave-one-out (j != i)
     subtracts trajectory i's own samples: cost (steps) x (bins), no loop over pairs. Regression
@@ -1324,10 +1328,13 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     Returns (advantages, returns G, baselines V) for the new trajectories, one array each."""
     G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (3)
     lens = np.array([len(g) for g in G])
-    if kernel == "timestep":
-        ts = np.arange(lens.max())
-        K = np.exp(-(ts[:, None] - ts[None]) ** 2 / (2 * sigma ** 2))                # Eq. (9)
-        feat = [np.arange(n) for n in lens]
+    if kernel == "distance" and dists is None:
+        raise ValueError("the distance kernel needs each trajectory's geodesic distances (dists)")
+    if kernel in ("timestep", "distance"):
+        feat = ([np.arange(n) for n in lens] if kernel == "timestep" else
+                [np.round(np.asarray(d, float)[:n] / STEP_M).astype(int) for d, n in zip(dists, lens)])
+        b = np.arange(max(f.max() for f in feat) + 1)
+        K = np.exp(-(b[:, None] - b[None]) ** 2 / (2 * sigma ** 2))                  # Eq. (9)
     elif kernel == "trajectory":
         _, gid = np.unique(np.asarray(groups), return_inverse=True)
         K, feat = np.eye(gid.max() + 1), [np.full(n, g) for n, g in zip(lens, gid)]
@@ -1373,6 +1380,13 @@ def value_error(G, V):
     """The paper's VE (Tab. Horizon): |G - V| at every step, overall and split at t = 200."""
     err, t = np.abs(np.concatenate(G) - np.concatenate(V)), np.concatenate([np.arange(len(g)) for g in G])
     return {"all": err, "t<200": err[t < 200], "t>=200": err[t >= 200]}
+
+
+def correlation(G, feature):
+    """Pearson correlation of the returns G with a step feature, over all steps of trajectories (the
+    paper's case for the timestep feature: elapsed steps 0.24, distance to the goal 0.09)."""
+    g, f = np.concatenate(G), np.concatenate(feature).astype(float)
+    return float(np.corrcoef(g, f)[0, 1]) if g.std() > 0 and f.std() > 0 else 0.0
 
 
 # ============================================================================ PPO
@@ -1588,7 +1602,6 @@ def stage_sft(cfg, device):
     save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
     trained = evaluate(policy, cfg, "sft")
     check = instruction_check(policy, cfg, min(30, cfg.demos))
-    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + cfg.eval_episodes - 1}), SR / SPL in %:")
     table([("No Training", untrained), (f"SFT ({cfg.sampling})", trained)])
     print(f"instruction check: p(STOP) at the demonstrator's stops {check['right']:.3f} with the right goal, "
           f"{check['wrong']:.3f} with a wrong one (a grounded policy: far lower)")
@@ -1604,14 +1617,15 @@ def stage_rl(cfg, device):
     policy, _ = load_checkpoint(sft_path, device, f"python longnav.py --stage sft --out {cfg.out}")
     ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT reference
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
-    name = f"rl-{cfg.kernel}" + (f"-s{cfg.sigma:g}" if cfg.kernel == "timestep" else "") + ("-sparse" if cfg.reward == "sparse" else "")
+    gaussian = cfg.kernel in ("timestep", "distance")                      # the kernels sigma shapes
+    name = f"rl-{cfg.kernel}" + (f"-s{cfg.sigma:g}" if gaussian else "") + ("-sparse" if cfg.reward == "sparse" else "")
     ck_path, metrics = os.path.join(cfg.out, name + ".pt"), os.path.join(cfg.out, name + ".jsonl")
     log_metrics(metrics, None, "w")  # a fresh file
     t0 = time.time()
     before = evaluate(policy, cfg, "sft")
     rng, gen = np.random.default_rng(cfg.seed + 1), torch.Generator().manual_seed(cfg.seed + 1)  # alike on every rank
     buffer, ve = deque(maxlen=BUFFER), {k: {b: [0.0, 0] for b in ("all", "t<200", "t>=200")} for k in KERNELS}
-    updates, evals = cfg.episodes // ROLLOUT_BATCH, []
+    updates, evals, corr = cfg.episodes // ROLLOUT_BATCH, [], []
     progress, u = Progress(updates, "rl", "updates"), 0
     try:
         for u in range(1, updates + 1):
@@ -1626,21 +1640,23 @@ def stage_rl(cfg, device):
             for tr in trajs:
                 if cfg.reward == "sparse":  # the paper's REINFORCE++ row: 1/0 outcome reward
                     tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
-                buffer.append((tr["rewards"], tr["seed"]))
-            rewards, groups = [b[0] for b in buffer], [b[1] for b in buffer]
+                buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
+            rewards, groups, dists = zip(*buffer)
             # every kernel on this same buffer: trains with cfg.kernel's A, compares VE without run-to-run noise
-            est = {k: hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch")
-                   for k in KERNELS}
+            est = {k: hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch",
+                                      dists=dists) for k in KERNELS}
             A, ve_u = est[cfg.kernel][0], {k: value_error(*est[k][1:]) for k in KERNELS}
             ve_mean = {k: {b: float(e.mean()) if len(e) else None for b, e in v.items()} for k, v in ve_u.items()}
             for k in KERNELS:
                 for b, e in ve_u[k].items():                              # running sums and counts
                     ve[k][b][0], ve[k][b][1] = ve[k][b][0] + e.sum(), ve[k][b][1] + len(e)
+            G = est[cfg.kernel][1]
+            corr.append((correlation(G, [np.arange(len(g)) for g in G]), correlation(G, [t["dist"][:-1] for t in trajs])))
             stats = [s for _ in range(cfg.ppo_epochs) for s in ppo_update(policy, ref, opt, trajs, A, rng.permutation(len(trajs)), gen)]
             wall = time.time() - t_u
             rec = dict(update=u, episodes=u * ROLLOUT_BATCH, sr=100 * float(np.mean([t["success"] for t in trajs])),
                        ret=float(np.mean([t["rewards"].sum() for t in trajs])), steps=float(np.mean([len(t["actions"]) for t in trajs])),
-                       seconds=round(wall, 2), rollout_share=round(t_rollout / wall, 3),
+                       seconds=round(wall, 2), rollout_share=round(t_rollout / wall, 3), corr_t=corr[-1][0], corr_d=corr[-1][1],
                        **{"ve" + ("" if b == "all" else "_" + b): x for b, x in ve_mean[cfg.kernel].items()}, ve_by_kernel=ve_mean,
                        **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
             log_metrics(metrics, rec)
@@ -1653,19 +1669,21 @@ def stage_rl(cfg, device):
         sys.exit(f"\ninterrupted at update {u}: checkpoint saved to {ck_path}")
     save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
     after = evaluate(policy, cfg, name)
-    label = {"constant": "HAPO (sigma=inf)", "trajectory": "HAPO (per-traj)", "timestep": f"HAPO (sigma={cfg.sigma:g})"}[cfg.kernel]
+    label = {"constant": "HAPO (sigma=inf)", "trajectory": "HAPO (per-traj)", "timestep": f"HAPO (sigma={cfg.sigma:g})",
+             "distance": f"HAPO (distance, {cfg.sigma:g})"}[cfg.kernel]
     if cfg.reward == "sparse":  # the paper's REINFORCE++ row: one baseline for all, 1/0 outcome
         label = "REINFORCE++ (sparse)" if cfg.kernel == "constant" else label + " sparse"
-    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + cfg.eval_episodes - 1}), SR / SPL in %:")
     table([("SFT", before), (label, after)])
     by_kernel = {k: {b: float(s / n) if n else None for b, (s, n) in v.items()} for k, v in ve.items()}
     print("value error |G - V| of each kernel's baseline on the same buffers (trained with: *):")
     for k, v in by_kernel.items():
         print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()))
+    corr = dict(zip(("timestep", "distance"), np.mean(corr, 0).tolist()))
+    print(f"correlation of the returns G with the steps taken {corr['timestep']:.3f}, with the goal's distance {corr['distance']:.3f}")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
-    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if cfg.kernel == "timestep" else None, reward=cfg.reward,
-                             row=label, before=before, after=after,
-                             value_error=by_kernel[cfg.kernel], value_error_by_kernel=by_kernel, episodes=u * ROLLOUT_BATCH, evals=evals,
+    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if gaussian else None, reward=cfg.reward, row=label, before=before,
+                             after=after, value_error=by_kernel[cfg.kernel], value_error_by_kernel=by_kernel, return_correlation=corr,
+                             episodes=u * ROLLOUT_BATCH, evals=evals,
                              seconds=round(time.time() - t0, 1)), metrics)
 
 
@@ -1767,37 +1785,29 @@ def binned(xs, ys, k):
 
 def learning_curves(out):
     """curves.png from the run folder's metrics: imitation loss by step; per RL run, rollout SR
-    (lines) and held-out SR (squares) by episode; the three kernels' value error by update."""
-    def read(f):  # the file's records; a line torn by a kill is skipped
-        recs = []
-        for line in open(os.path.join(out, f)):
-            try:
+    (lines) and held-out SR (squares) by episode; each kernel's value error by update."""
+    def read(f):  # the file's records (none if it is absent); a line torn by a kill is skipped
+        recs, path = [], os.path.join(out, f)
+        for line in open(path) if os.path.exists(path) else []:
+            with contextlib.suppress(ValueError):
                 recs.append(json.loads(line))
-            except ValueError:
-                pass
         return recs
-    panels = []
-    if os.path.exists(os.path.join(out, "sft.jsonl")):
-        recs = [r for r in read("sft.jsonl") if "step" in r]
-        if recs:
-            panels.append(plot("imitation loss", [("loss", *binned(np.array([r["step"] for r in recs], float),
-                                                                       np.array([r["loss"] for r in recs]), 50), False)], "step"))
-    runs = sorted(f for f in os.listdir(out) if f.startswith("rl-") and f.endswith(".jsonl"))
-    sr, ve = [], []
-    for f in runs:
-        recs = read(f)
-        ups = [r for r in recs if "update" in r]
+    arr = lambda recs, key: np.array([r[key] for r in recs], float)
+    steps, panels, sr, ve = [r for r in read("sft.jsonl") if "step" in r], [], [], []
+    if steps:
+        panels.append(plot("imitation loss", [("loss", *binned(arr(steps, "step"), arr(steps, "loss"), 50), False)], "step"))
+    for f in sorted(f for f in os.listdir(out) if f.startswith("rl-") and f.endswith(".jsonl")):
+        recs, name = read(f), f[3:-6]
+        ups, end = [r for r in recs if "update" in r], [r for r in recs if r.get("stage") == "rl"]
         if not ups:
             continue
-        name = f[3:-6]
-        sr.append((name + " rollout", *binned(np.array([r["episodes"] for r in ups], float), np.array([r["sr"] for r in ups]), 25), False))
-        end = [r for r in recs if r.get("stage") == "rl"]
-        if end:
+        sr.append((name + " rollout", *binned(arr(ups, "episodes"), arr(ups, "sr"), 25), False))
+        if end:  # held-out SR before, at each --eval-every, after
             held = [(0, end[0]["before"]["sr"])] + [(e["update"] * ROLLOUT_BATCH, e["sr"]) for e in end[0]["evals"]]
             sr.append((name + " held-out", *np.array(held + [(end[0]["episodes"], end[0]["after"]["sr"])]).T, True))
         if not ve or name.startswith("timestep"):  # the default kernel's run, where present
-            ve, ve_run = [(k, *binned(np.array([r["update"] for r in ups], float), np.array([r["ve_by_kernel"][k]["all"] for r in ups]), 10),
-                           False) for k in KERNELS], name
+            ve, ve_run = [(k, *binned(arr(ups, "update"), np.array([r["ve_by_kernel"][k]["all"] for r in ups]), 10), False)
+                          for k in ups[0]["ve_by_kernel"]], name
     if sr:
         panels += [plot("rl: success rate %", sr, "episodes"), plot(f"value error, {ve_run} buffers", ve, "update")]
     if not panels:

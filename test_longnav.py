@@ -747,8 +747,9 @@ def test_trajectory_kernel_outcome_loo_no_norm_is_rloo():
             assert expect == pytest.approx(n / (n - 1) * (s[i] - s[[j for j in range(len(s)) if groups[j] == groups[i]]].mean()))
 
 
-def naive_baseline(R, gamma, sigma):
-    """Eq. (4) with the timestep kernel, as a plain loop over (i, t, j, t')."""
+def naive_baseline(R, gamma, sigma, feature=lambda i, t: t):
+    """Eq. (4) with a Gaussian kernel over a step's feature (default: its time step), as a plain
+    loop over (i, t, j, t')."""
     G = [returns(r, gamma) for r in R]
     V = []
     for i, gi in enumerate(G):
@@ -759,7 +760,7 @@ def naive_baseline(R, gamma, sigma):
                 if j == i:
                     continue
                 for tp in range(len(gj)):
-                    k = math.exp(-(t - tp) ** 2 / (2 * sigma ** 2))
+                    k = math.exp(-(feature(i, t) - feature(j, tp)) ** 2 / (2 * sigma ** 2))
                     num, den = num + k * gj[tp], den + k
             v.append(num / den)
         V.append(np.array(v))
@@ -779,6 +780,28 @@ def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
     _, _, V2 = L.hapo_advantages(R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none")
     np.testing.assert_allclose(V2[3], V[3], atol=1e-10)    # ... its baseline does not
     assert np.abs(V2[0] - V[0]).max() > 1e-6               # the others' do
+
+
+def test_distance_kernel_regresses_on_the_steps_still_to_walk():
+    rng = np.random.default_rng(16)
+    R = ragged(rng, 6, hi=20)
+    D = [rng.uniform(0, 12, len(r) + 1) for r in R]      # geodesic distance before each step, and at the end
+    G_ref, V_ref = naive_baseline(R, 0.9, 5.0, lambda i, t: round(D[i][t] / 0.25))
+    A, G, V = L.hapo_advantages(R, list(range(6)), 6, "distance", sigma=5.0, gamma=0.9, loo=True, norm="none", dists=D)
+    for a, v, gr, vr in zip(A, V, G_ref, V_ref):
+        np.testing.assert_allclose(v, vr, atol=1e-10)
+        np.testing.assert_allclose(a, gr - vr, atol=1e-10)
+    with pytest.raises(ValueError, match="dists"):
+        L.hapo_advantages(R, list(range(6)), 6, "distance")
+
+
+def test_return_correlation_is_pearsons():
+    rng = np.random.default_rng(17)
+    G, f = [rng.normal(size=n) for n in (5, 9)], [rng.uniform(size=n) for n in (5, 9)]
+    g, x = np.concatenate(G), np.concatenate(f)
+    expect = ((g - g.mean()) * (x - x.mean())).sum() / math.sqrt(((g - g.mean()) ** 2).sum() * ((x - x.mean()) ** 2).sum())
+    assert L.correlation(G, f) == pytest.approx(expect, abs=1e-12)
+    assert L.correlation([np.ones(4)], [np.arange(4)]) == 0.0              # a constant: no correlation, not nan
 
 
 def test_timestep_kernel_limits():
@@ -939,6 +962,10 @@ def test_tiny_rl_run(sft_run):
         lines = [json.loads(x) for x in f]
     assert lines[0]["update"] == 1 and {"sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200", "ve_by_kernel"} <= set(lines[0])
     assert lines[-1]["stage"] == "rl"
+    ups = [x for x in lines if "update" in x]                               # the run's correlation: the updates' mean
+    assert summary["return_correlation"] == pytest.approx(dict(timestep=np.mean([x["corr_t"] for x in ups]),
+                                                                distance=np.mean([x["corr_d"] for x in ups])))
+    assert all(-1 <= x["corr_t"] <= 1 and -1 <= x["corr_d"] <= 1 for x in ups)
     # the vision encoder stays frozen: bit-identical in the pretraining cache, after SFT and after RL
     [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
     pretrained = _encoder_weights(os.path.join(out, cache), prefix="")
@@ -949,6 +976,9 @@ def test_tiny_rl_run(sft_run):
     policy = L.Policy()
     policy.load_state_dict(ck["model"])
     assert not torch.equal(policy.proj[0].weight, L.Policy().proj[0].weight)   # ... while the rest learned
+    d = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "1", "--kernel", "distance", "--ranks", "1"])
+    assert d["row"] == "HAPO (distance, 30)" and d["sigma"] == 30 and os.path.exists(os.path.join(out, "rl-distance-s30.pt"))
+    assert d["value_error"] == d["value_error_by_kernel"]["distance"]
 
 
 def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(sft_run, tmp_path, capsys):
