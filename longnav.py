@@ -45,6 +45,7 @@ import torch.nn.functional as F
 # ============================================================================ config
 STAGES = ("show", "bench", "sft", "rl")
 KERNELS = ("constant", "trajectory", "timestep", "distance")
+GAUSSIAN = ("timestep", "distance")  # the kernels --sigma shapes (Eq. 9)
 
 
 def _opt(default, help, choices=None, lo=None, hi=None):
@@ -1330,7 +1331,7 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     lens = np.array([len(g) for g in G])
     if kernel == "distance" and dists is None:
         raise ValueError("the distance kernel needs each trajectory's geodesic distances (dists)")
-    if kernel in ("timestep", "distance"):
+    if kernel in GAUSSIAN:
         feat = ([np.arange(n) for n in lens] if kernel == "timestep" else
                 [np.round(np.asarray(d, float)[:n] / STEP_M).astype(int) for d, n in zip(dists, lens)])
         b = np.arange(max(f.max() for f in feat) + 1)
@@ -1617,8 +1618,7 @@ def stage_rl(cfg, device):
     policy, _ = load_checkpoint(sft_path, device, f"python longnav.py --stage sft --out {cfg.out}")
     ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT reference
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
-    gaussian = cfg.kernel in ("timestep", "distance")                      # the kernels sigma shapes
-    name = f"rl-{cfg.kernel}" + (f"-s{cfg.sigma:g}" if gaussian else "") + ("-sparse" if cfg.reward == "sparse" else "")
+    name = f"rl-{cfg.kernel}" + (f"-s{cfg.sigma:g}" if cfg.kernel in GAUSSIAN else "") + ("-sparse" if cfg.reward == "sparse" else "")
     ck_path, metrics = os.path.join(cfg.out, name + ".pt"), os.path.join(cfg.out, name + ".jsonl")
     log_metrics(metrics, None, "w")  # a fresh file
     t0 = time.time()
@@ -1678,12 +1678,12 @@ def stage_rl(cfg, device):
     print("value error |G - V| of each kernel's baseline on the same buffers (trained with: *):")
     for k, v in by_kernel.items():
         print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()))
-    corr = dict(zip(("timestep", "distance"), np.mean(corr, 0).tolist()))
-    print(f"correlation of the returns G with the steps taken {corr['timestep']:.3f}, with the goal's distance {corr['distance']:.3f}")
+    corr_G = dict(zip(("timestep", "distance"), np.mean(corr, 0).tolist()))   # the run's mean of each update's
+    print(f"correlation of the returns G with the steps taken {corr_G['timestep']:.3f}, with the goal's distance {corr_G['distance']:.3f}")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
-    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if gaussian else None, reward=cfg.reward, row=label, before=before,
-                             after=after, value_error=by_kernel[cfg.kernel], value_error_by_kernel=by_kernel, return_correlation=corr,
-                             episodes=u * ROLLOUT_BATCH, evals=evals,
+    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if cfg.kernel in GAUSSIAN else None, reward=cfg.reward,
+                             row=label, before=before, after=after, value_error=by_kernel[cfg.kernel],
+                             value_error_by_kernel=by_kernel, return_correlation=corr_G, episodes=u * ROLLOUT_BATCH, evals=evals,
                              seconds=round(time.time() - t0, 1)), metrics)
 
 
