@@ -33,6 +33,7 @@ import time
 import zlib
 from collections import deque
 from dataclasses import dataclass, field
+import functools
 from functools import cached_property, lru_cache
 
 import numpy as np
@@ -65,7 +66,7 @@ class Config:
     pretrain_steps: int = _opt(1500, "encoder pretraining steps of 256 views", lo=1)
     # imitation warm-up (Section IV-C, appendix "SFT")
     demos: int = _opt(1000, "demonstrations generated on training houses", lo=1)
-    sft_steps: int = _opt(3000, "imitation gradient steps", lo=1)
+    sft_steps: int = _opt(6000, "imitation gradient steps", lo=1)
     batch: int = _opt(4, "trajectories per imitation step (imitation is compute-bound: small batches, many steps)", lo=1)
     lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
     sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for stop bias) or random", ("uniform", "random"))
@@ -85,7 +86,8 @@ class Config:
     # model (defaults sized for a CPU)
     d_model: int = _opt(64, "transformer width", lo=8)
     layers: int = _opt(2, "transformer blocks", lo=1)
-    heads: int = _opt(4, "attention heads", lo=1)
+    heads: int = _opt(2, "attention heads (CPU flash attention is slow at heads 16 wide: 32 pays)", lo=1)
+    strips: int = _opt(4, "visual tokens per frame: the frame cut into this many column strips", lo=1)
 
 
 def parse_args(argv=None):
@@ -100,8 +102,12 @@ def parse_args(argv=None):
             p.error(f"--{f.name.replace('_', '-')} {v} must be a finite number")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             p.error(f"--{f.name.replace('_', '-')} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
-    if cfg.d_model % cfg.heads:
-        p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads}")
+    if cfg.d_model % cfg.heads or (cfg.d_model // cfg.heads) % 2:
+        p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads} into heads of an "
+                f"even width (RoPE turns pairs of channels)")
+    if IMG_W % cfg.strips or (IMG_W // cfg.strips) % 4:
+        p.error(f"--strips {cfg.strips} must cut the {IMG_W} columns into strips of a multiple of 4 "
+                f"columns (the encoder's 4 x 4 patches): 1, 2, 4, 8 or 16")
     if cfg.ranks > cfg.batch:
         p.error(f"--ranks {cfg.ranks} needs --batch of at least as many trajectories (got {cfg.batch})")
     return cfg
@@ -799,8 +805,6 @@ def demonstrate(seed, max_steps=EVAL_STEPS):
 # on labels the raycaster gives for free (what each strip's columns hit, and how far), then frozen.
 # Imitation and RL then spend their compute on acting, not on learning to see, and a frame's
 # features are computed once: for pruning (Eq. 6, as the paper writes it), the policy and PPO.
-N_PATCH = 8                       # visual tokens per frame: column strips of 8 columns
-PATCH_W = IMG_W // N_PATCH
 FEAT = 64                         # width of one visual feature x_t (per strip)
 LABELS = len(OBJECTS) + 1 + len(ROOM_TYPES) + 2   # per strip: what (objects, none; wall type), how far
 WHAT = slice(0, len(OBJECTS) + 1)                 # ... laid out: no object, then each category,
@@ -810,29 +814,31 @@ PRETRAIN_SEEDS = 3_000_000     # training houses from here, 100 views each; one 
 
 
 class Encoder(nn.Module):
-    """E (Eq. 5): a frame (N, H, W, 3) uint8 -> N_PATCH features (N, P, FEAT), one per strip. Each
-    4 x 4 pixel patch goes through one small shared layer (a colour detector), the strip's 24
-    patch features are mixed into one vector, and a LayerNorm without weights keeps every feature
-    at one scale, so cosine similarities (pruning) and the projector see comparable vectors."""
+    """E (Eq. 5): a frame (N, H, W, 3) uint8 -> P features (N, P, FEAT), one per column strip.
+    Each 4 x 4 pixel patch goes through one small shared layer (a colour detector), the strip's
+    patch features (12 rows x 4 for strips of 16 columns) are mixed into one vector, and a
+    LayerNorm without weights keeps every feature at one scale, so cosine similarities (pruning)
+    and the projector see comparable vectors."""
 
-    def __init__(self):
+    def __init__(self, strips=4):
         super().__init__()
+        self.strips = strips
         self.pix = nn.Linear(4 * 4 * 3, 32)
-        self.patch = nn.Linear(32 * (IMG_H // 4) * (PATCH_W // 4), FEAT)
+        self.patch = nn.Linear(32 * (IMG_H // 4) * (IMG_W // strips // 4), FEAT)
 
     def forward(self, frames):
-        N = frames.shape[0]
-        pix = frames.view(N, IMG_H // 4, 4, N_PATCH, PATCH_W // 4, 4, 3).permute(0, 3, 1, 4, 2, 5, 6)
+        N, P = frames.shape[0], self.strips
+        pix = frames.view(N, IMG_H // 4, 4, P, IMG_W // P // 4, 4, 3).permute(0, 3, 1, 4, 2, 5, 6)
         pix = pix.flatten(4).float().div(255).sub(0.5)                      # (N, P, H/4, W/4P, 48)
         return F.layer_norm(self.patch(F.gelu(self.pix(pix)).flatten(2)), (FEAT,))
 
 
-def strip_labels(cols):
+def strip_labels(cols, strips):
     """Per strip, from render's columns (N, IMG_W, 4): the share of its columns whose ray hits each
     object category or none, the share hitting each room type's wall, the mean log depth of the
     wall, and of the object where one shows (0 where none). (N, P, LABELS) float32."""
     N, obj, room = len(cols), cols[..., 0].astype(int), cols[..., 1].astype(int)
-    strips = lambda x: x.reshape(N, N_PATCH, PATCH_W, *x.shape[2:])
+    strips = lambda x, P=strips: x.reshape(N, P, IMG_W // P, *x.shape[2:])
     what = strips(np.eye(len(OBJECTS) + 1)[obj + 1]).mean(2)            # column 0: no object
     wall = strips(np.eye(len(ROOM_TYPES))[room]).mean(2)
     shows = strips(obj >= 0)
@@ -841,9 +847,9 @@ def strip_labels(cols):
     return np.concatenate([what, wall, wall_depth[..., None], obj_depth[..., None]], -1).astype(np.float32)
 
 
-def random_views(seed, n=100):
+def random_views(seed, strips, n=100):
     """n views of training house `seed` from random free poses (at the agent's headings): frames
-    (n, H, W, 3) and their strip labels. Perception pretraining's data."""
+    (n, H, W, 3) and the labels of their `strips` strips. Perception pretraining's data."""
     rng = np.random.default_rng(seed)
     house = make_house(rng)
     free, body = np.argwhere(Grid(house).free), Body(house)
@@ -854,7 +860,7 @@ def random_views(seed, n=100):
         img, _, c = render(body, house)
         frames.append(img)
         cols.append(c)
-    return np.stack(frames), strip_labels(np.stack(cols))
+    return np.stack(frames), strip_labels(np.stack(cols), strips)
 
 
 def encoder_loss(pred, y):
@@ -868,8 +874,8 @@ def pretrain_encoder(cfg, device):
     the frozen encoder and its report: held-out accuracy of the strip's main object category (on
     strips showing one), of its wall's room type, and the seconds spent."""
     torch.manual_seed(cfg.seed)
-    key = source_key("world", "model", cfg.seed, cfg.views, cfg.pretrain_steps)
-    path, encoder = os.path.join(cfg.out, f"encoder-{key}.pt"), Encoder().to(device)
+    key = source_key("world", "model", cfg.seed, cfg.views, cfg.pretrain_steps, cfg.strips)
+    path, encoder = os.path.join(cfg.out, f"encoder-{key}.pt"), Encoder(cfg.strips).to(device)
     if os.path.exists(path):
         try:
             ck = torch.load(path, map_location=device, weights_only=True)
@@ -882,7 +888,7 @@ def pretrain_encoder(cfg, device):
     t0 = time.time()
     houses = -(-cfg.views // 100)                      # to train on; then a tenth as many held out
     seeds = [PRETRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(houses + max(1, houses // 10))]
-    views = shared(random_views, seeds, "views", "houses")
+    views = shared(functools.partial(random_views, strips=cfg.strips), seeds, "views", "houses")
     frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
     labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
     n = 100 * houses                                   # views before n train E, the rest score it
@@ -914,7 +920,6 @@ def pretrain_encoder(cfg, device):
 
 # ============================================================================ model
 START = len(ACTIONS)              # the "previous action" token of the first step
-SLOT_ACT, SLOT_INSTR = N_PATCH, N_PATCH + 1
 
 
 class Pruner:
@@ -924,25 +929,25 @@ class Pruner:
     once recorded, in SFT and RL alike. Causal by construction; the first frame is always kept
     whole; delta >= 1 keeps everything."""
 
-    def __init__(self, rows, delta, max_steps, device="cpu"):
-        self.delta = delta
-        self.hist = torch.zeros(rows, max_steps * N_PATCH + N_PATCH, FEAT, device=device)
+    def __init__(self, rows, delta, max_steps, strips, device="cpu"):
+        self.delta, self.P = delta, strips
+        self.hist = torch.zeros(rows, (max_steps + 1) * strips, FEAT, device=device)
         self.n = torch.zeros(rows, dtype=torch.long, device=device)  # kept tokens held per row
 
     def __call__(self, x, live):
         """x: this step's frozen-encoder features (B, P, FEAT); live: rows still running."""
         feats, rows = F.normalize(x, dim=-1), x.shape[0]
         if self.delta >= 1.0:
-            return live[:, None].expand(rows, N_PATCH).clone()
+            return live[:, None].expand(rows, self.P).clone()
         N = int(self.n.max())
-        keep = torch.ones(rows, N_PATCH, dtype=torch.bool, device=feats.device)
+        keep = torch.ones(rows, self.P, dtype=torch.bool, device=feats.device)
         if N:
             sim = feats @ self.hist[:, :N].transpose(1, 2)                       # (B, P, N)
             sim.masked_fill_(torch.arange(N, device=feats.device) >= self.n[:, None, None], -2.0)
             keep = sim.amax(-1) < self.delta                                      # Eq. (6)
         keep &= live[:, None]
         order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)        # kept first
-        idx = self.n[:, None] + torch.arange(N_PATCH, device=feats.device)
+        idx = self.n[:, None] + torch.arange(self.P, device=feats.device)
         self.hist[torch.arange(rows, device=feats.device)[:, None], idx] = feats.gather(1, order[..., None].expand_as(feats))
         self.n += keep.sum(1)
         return keep
@@ -954,10 +959,10 @@ def prune_masks(trajectories, delta, rows=32):
     out, order = [None] * len(trajectories), sorted(range(len(trajectories)), key=lambda i: len(trajectories[i]))
     for idx in (order[s:s + rows] for s in range(0, len(order), rows)):
         T = torch.tensor([len(trajectories[i]) for i in idx])
-        x = torch.zeros(len(idx), int(T.max()), N_PATCH, FEAT)
+        x = torch.zeros(len(idx), int(T.max()), *trajectories[idx[0]].shape[1:])
         for r, i in enumerate(idx):
             x[r, :T[r]] = torch.as_tensor(trajectories[i])
-        p = Pruner(len(idx), delta, x.shape[1])
+        p = Pruner(len(idx), delta, x.shape[1], x.shape[2])
         keep = torch.stack([p(x[:, t], t < T) for t in range(x.shape[1])], 1).numpy()
         for r, i in enumerate(idx):
             out[i] = keep[r, :T[r]]
@@ -1019,14 +1024,15 @@ class Policy(nn.Module):
     Positions: every token has its step index (RoPE, in the attention) and its slot (which strip,
     action or instruction), so removing pruned tokens never changes what the rest mean."""
 
-    def __init__(self, d_model=64, layers=2, heads=4):
+    def __init__(self, d_model=64, layers=2, heads=2, strips=4):
         super().__init__()
-        self.dims = dict(d_model=d_model, layers=layers, heads=heads)
-        self.encoder = Encoder().requires_grad_(False)                    # E, pretrained and frozen
+        self.dims = dict(d_model=d_model, layers=layers, heads=heads, strips=strips)
+        self.P, self.slot_act, self.slot_instr = strips, strips, strips + 1  # slots: strips, e, I
+        self.encoder = Encoder(strips).requires_grad_(False)             # E, pretrained and frozen
         self.proj = nn.Sequential(nn.Linear(FEAT, d_model), nn.GELU(), nn.Linear(d_model, d_model))  # as a VLM's merger
         self.act = nn.Embedding(len(ACTIONS) + 1, d_model)             # D: previous action (or START)
         self.instr = nn.Embedding(len(CATEGORIES), d_model)
-        self.slot = nn.Embedding(N_PATCH + 2, d_model)
+        self.slot = nn.Embedding(strips + 2, d_model)
         self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
         self.ln, self.head = nn.LayerNorm(d_model), nn.Linear(d_model, len(ACTIONS) + 1)  # + "target in view"
         # Slots start small (GPT's 0.02); the goal and previous action at unit scale: with a 0.02
@@ -1050,10 +1056,10 @@ class Policy(nn.Module):
         """Tokens of N steps (N, P + 2, d), their validity and step index: [instruction (valid at
         t = 0 only), P visual tokens (valid where kept; only those are projected), previous action]."""
         N, s = feats.shape[0], self.slot.weight
-        vis = torch.zeros(N, N_PATCH, s.shape[1], device=s.device)
+        vis = torch.zeros(N, self.P, s.shape[1], device=s.device)
         vis[keep] = self.proj(feats[keep])                                   # f_t = m_t x_t, Eq. (6)
-        x = torch.cat([(self.instr(cat) + s[SLOT_INSTR])[:, None], vis + s[:N_PATCH],
-                       (self.act(prev) + self.instr(cat) + s[SLOT_ACT])[:, None]], 1)  # e_{t-1} = D(a_{t-1})
+        x = torch.cat([(self.instr(cat) + s[self.slot_instr])[:, None], vis + s[:self.P],
+                       (self.act(prev) + self.instr(cat) + s[self.slot_act])[:, None]], 1)  # e_{t-1} = D(a_{t-1})
         valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
         return x, valid, t[:, None].expand(valid.shape)
 
@@ -1064,7 +1070,7 @@ class Policy(nn.Module):
 
     def new_cache(self, rows, max_steps):
         d, h = self.dims["d_model"], self.dims["heads"]
-        cap = 1 + max_steps * (N_PATCH + 1) + N_PATCH + 2
+        cap = 1 + max_steps * (self.P + 1) + self.P + 2
         return KVCache(len(self.blocks), rows, cap, h, d // h, self.device)
 
     @torch.no_grad()
@@ -1124,7 +1130,7 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
     B = min(rows, len(seeds))
     envs, cur, out = [NavEnv(max_steps) for _ in range(B)], [None] * B, [None] * len(seeds)
     todo = deque(enumerate(zip(seeds, keys)))
-    cache, pruner = policy.new_cache(B, max_steps), Pruner(B, delta, max_steps, dev)
+    cache, pruner = policy.new_cache(B, max_steps), Pruner(B, delta, max_steps, policy.P, dev)
     frames = np.zeros((B, IMG_H, IMG_W, 3), np.uint8)
     prev, t, cat = (torch.zeros(B, dtype=torch.long, device=dev) for _ in range(3))
     progress = Progress(len(seeds), label, "episodes", per_rank=True) if label else None
@@ -1278,6 +1284,27 @@ def attach_features(policy, demos, delta):
 def il_loss(logits, targets, is_act):
     """Eq. (10): negative log-likelihood of the demonstrated actions, only at action tokens."""
     return F.cross_entropy(logits[is_act], targets[is_act])
+
+
+def il_step(policy, opt, mine, batch_steps):
+    """One teacher-forced gradient step on this rank's demonstrations `mine`: one causal pass over
+    each whole episode (Eq. 10 plus the grounding label). The loss is this rank's share of the
+    mean over the batch's `batch_steps` action tokens, so the ranks' summed gradients are one
+    process's. Returns the loss and the number of token slots the pass computed."""
+    policy.train()
+    device = policy.device
+    logits, is_act, seen = policy(mine)
+    targets = torch.zeros(is_act.shape, dtype=torch.long, device=device)
+    targets[is_act] = torch.as_tensor(np.concatenate([d["actions"] for d in mine]), device=device)
+    sees = torch.as_tensor(np.concatenate([d["sees"] for d in mine]), dtype=torch.float32, device=device)
+    loss = il_loss(logits, targets, is_act) + GROUND_W * F.binary_cross_entropy_with_logits(seen[is_act], sees)
+    loss = loss * sum(len(d["actions"]) for d in mine) / batch_steps  # its share of the mean
+    opt.zero_grad()
+    loss.backward()
+    sync(policy, grads=True)
+    torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
+    opt.step()
+    return loss.item(), is_act.shape[0] * is_act.shape[1]
 
 
 @torch.no_grad()
@@ -1561,7 +1588,7 @@ def stage_sft(cfg, device):
     demos = make_demos(cfg)
     encoder, pretrained = pretrain_encoder(cfg, device)
     torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same seed, the same policy
-    policy = Policy(cfg.d_model, cfg.layers, cfg.heads).to(device)
+    policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
     policy.encoder.load_state_dict(encoder.state_dict())
     sync(policy)                                       # every rank starts from rank 0's weights
     demos = attach_features(policy, demos, cfg.delta)
@@ -1578,23 +1605,12 @@ def stage_sft(cfg, device):
     progress, losses, step = Progress(cfg.sft_steps, "sft", "steps"), [], 0
     try:
         for step in range(1, cfg.sft_steps + 1):
-            policy.train()
             batch = [demos[i] for i in sampler(cfg.batch)]
             mine = share(batch, [len(d["actions"]) for d in batch])  # this rank's trajectories
-            logits, is_act, seen = policy(mine)
-            targets = torch.zeros(is_act.shape, dtype=torch.long, device=device)
-            targets[is_act] = torch.as_tensor(np.concatenate([d["actions"] for d in mine]), device=device)
-            sees = torch.as_tensor(np.concatenate([d["sees"] for d in mine]), dtype=torch.float32, device=device)
-            loss = il_loss(logits, targets, is_act) + GROUND_W * F.binary_cross_entropy_with_logits(seen[is_act], sees)
-            loss = loss * sum(len(d["actions"]) for d in mine) / sum(len(d["actions"]) for d in batch)  # its share of the mean
-            opt.zero_grad()
-            loss.backward()
-            sync(policy, grads=True)
-            torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
-            opt.step()
+            loss, slots = il_step(policy, opt, mine, sum(len(d["actions"]) for d in batch))
             sched.step()
-            losses.append(total(loss.item()))
-            tokens = int(total(is_act.shape[0] * is_act.shape[1]))
+            losses.append(total(loss))
+            tokens = int(total(slots))
             log_metrics(metrics, dict(step=step, loss=losses[-1], tokens=tokens, lr=sched.get_last_lr()[0]))
             progress.update(step, loss=np.mean(losses[-20:]))
     except KeyboardInterrupt:
@@ -1882,14 +1898,14 @@ def stage_bench(cfg, device):
     print(f"environment: {sps:.0f} steps/s (render + physics + geodesic, one core, {IMG_H}x{IMG_W})")
     # 2. per-step policy latency with and without the KV cache, batch 1, real frames
     ck = os.path.join(cfg.out, "sft.pt")
-    policy = load_checkpoint(ck, device, "")[0] if os.path.exists(ck) else Policy(cfg.d_model, cfg.layers, cfg.heads).to(device)
+    policy = load_checkpoint(ck, device, "")[0] if os.path.exists(ck) else Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
     policy.eval()
     frames, turns = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=401)])[0]), (50, 100, 200, 400)
 
     def cached_ms(delta, repeats=3):  # median of the 10 steps up to each turn count, over 3 rollouts
         live, ms = torch.ones(1, dtype=torch.bool, device=device), np.zeros((repeats, 401))
         for r in range(repeats):
-            cache, pruner = policy.new_cache(1, 401), Pruner(1, delta, 401, device)
+            cache, pruner = policy.new_cache(1, 401), Pruner(1, delta, 401, policy.P, device)
             for t in range(401):
                 s = time.perf_counter()
                 x = policy.encode(frames[t:t + 1])
@@ -1911,10 +1927,18 @@ def stage_bench(cfg, device):
     print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in turns))
     print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
     print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
-    # 3. pruning: tokens kept on demonstrations, latency at 400 turns, success of the SFT checkpoint
+    # 3. imitation steps per second, and the share of this machine's matmul rate they reach
+    demos = attach_features(policy, [demonstrate(TRAIN_SEEDS + k) for k in range(24)], cfg.delta)
+    il = imitation_rate(policy, demos, cfg)
+    print(f"imitation: {il['steps_per_s']:.2f} steps/s (batches of {cfg.batch} drawn as training "
+          f"draws them, {il['tokens_per_step']:.0f} tokens a step, one process, "
+          f"{torch.get_num_threads()} threads): {il['gflops']:.1f} GFLOP/s by a hand count, "
+          f"{100 * il['matmul_share']:.0f} % of this machine's float32 matmul rate "
+          f"({il['matmul_gflops']:.0f} GFLOP/s)")
+    # 4. pruning: tokens kept on demonstrations, latency at 400 turns, success of the SFT checkpoint
     pruning, n_eval = [], min(cfg.eval_episodes, 100)
-    demos = [policy.encode(demonstrate(TRAIN_SEEDS + k)["frames"]).cpu().numpy() for k in range(10)]
-    for delta in sorted({1.0, 0.998, cfg.delta, 0.99, 0.98}, reverse=True):
+    demos = [d["feats"] for d in demos[:10]]
+    for delta in sorted({1.0, 0.998, cfg.delta, 0.99, 0.98, 0.95}, reverse=True):
         c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
         kept = float(np.mean(np.concatenate([m[1:].ravel() for m in prune_masks(demos, delta)])))
         sr = evaluate(policy, c, f"delta {delta}")["sr"] if os.path.exists(ck) else None
@@ -1924,8 +1948,58 @@ def stage_bench(cfg, device):
     for p in pruning:
         print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  {p['step_ms']:6.2f} ms/step at 400 turns  "
               f"SR {p['sr'] if p['sr'] is None else round(p['sr'], 1)}")
-    return finish("bench", dict(env_steps_per_s=round(sps), kv_step_ms=kv, nocache_step_ms=nocache, pruning=pruning,
-                                device=str(device), threads=torch.get_num_threads()))
+    return finish("bench", dict(env_steps_per_s=round(sps), kv_step_ms=kv, nocache_step_ms=nocache, imitation=il,
+                                pruning=pruning, device=str(device), threads=torch.get_num_threads()))
+
+
+def matmul_gflops(device, n=1024, seconds=2.0):
+    """This machine's float32 matmul rate (GFLOP/s): the ceiling a step's matmuls could reach."""
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    a @ b
+    done, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ b
+        done += 1
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return 2 * n ** 3 * done / (time.perf_counter() - t0) / 1e9
+
+
+def il_flops(policy, batch):
+    """A hand count of one imitation step's floating-point operations. Forward, per block and
+    episode of L valid tokens: 24 L d^2 in the linear layers (qkv 3 d^2, out d^2, MLP 8 d^2 MACs
+    a token) and 2 L^2 d in causal attention (QK^T and AV over half the square); the projector
+    and the head beside them; the backward pass twice the forward."""
+    d, n_layers = policy.dims["d_model"], policy.dims["layers"]
+    flops = 0.0
+    for e in batch:
+        n_vis = float(e["keep"].sum())
+        L = 1 + n_vis + len(e["actions"])
+        flops += n_layers * (24 * L * d * d + 2 * L * L * d)
+        flops += 2 * n_vis * (FEAT * d + d * d) + 2 * L * d * (len(ACTIONS) + 1)
+    return 3 * flops
+
+
+def imitation_rate(policy, demos, cfg, seconds=10.0):
+    """Imitation steps per second of a copy of `policy` on demonstrations, batches drawn by the
+    length-balanced sampler, and the hand-counted FLOP rate against this machine's matmul rate."""
+    policy = copy.deepcopy(policy)
+    opt = torch.optim.AdamW(policy.trainable(), lr=1e-4)
+    sampler = LengthSampler([len(d["actions"]) for d in demos], cfg.sampling, np.random.default_rng(cfg.seed))
+    batches = [[demos[i] for i in sampler(cfg.batch)] for _ in range(1000)]
+    for b in batches[:2]:  # warm-up
+        il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
+    n, tokens, flops, t0 = 0, 0, 0.0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds and n < len(batches):
+        b = batches[2 + n]
+        il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
+        tokens += sum(1 + int(d["keep"].sum()) + len(d["actions"]) for d in b)  # valid tokens
+        flops += il_flops(policy, b)
+        n += 1
+    wall = time.perf_counter() - t0
+    peak = matmul_gflops(policy.device)
+    return dict(steps_per_s=n / wall, tokens_per_step=tokens / n, gflops=flops / wall / 1e9,
+                matmul_gflops=peak, matmul_share=flops / wall / 1e9 / peak)
 
 
 # ============================================================================ CLI

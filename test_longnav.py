@@ -346,18 +346,21 @@ def test_camera_sees_what_pymunk_segment_queries_see():
     np.testing.assert_allclose(cols[..., 2:], ref[..., 2:], atol=1e-6)
 
 
-def test_strip_labels_are_shares_and_log_depths_of_the_columns():
+@pytest.mark.parametrize("strips", [4, 8])
+def test_strip_labels_are_shares_and_log_depths_of_the_columns(strips):
     """The pretraining labels of a strip, computed here from the columns by hand."""
+    W = L.IMG_W // strips
     rng = np.random.default_rng(0)
     cols = np.stack([rng.integers(-1, len(L.OBJECTS), (3, L.IMG_W)), rng.integers(0, len(L.ROOM_TYPES), (3, L.IMG_W)),
                      rng.uniform(0.3, 5, (3, L.IMG_W)), rng.uniform(0.3, 9, (3, L.IMG_W))], -1)
     cols[..., 2] = np.where(cols[..., 0] < 0, np.inf, cols[..., 2])
-    cols[0, :L.PATCH_W, 0] = -1                                         # a strip showing no object
-    y = L.strip_labels(cols)
+    cols[0, :W, 0] = -1                                                 # a strip showing no object
+    y = L.strip_labels(cols, strips)
+    assert y.shape == (3, strips, L.LABELS)
     o = len(L.OBJECTS) + 1
     for n in range(3):
-        for p in range(L.N_PATCH):
-            c = cols[n, p * L.PATCH_W:(p + 1) * L.PATCH_W]
+        for p in range(strips):
+            c = cols[n, p * W:(p + 1) * W]
             for k in range(-1, len(L.OBJECTS)):
                 assert y[n, p, k + 1] == pytest.approx(np.mean(c[:, 0] == k))
             for k in range(len(L.ROOM_TYPES)):
@@ -524,7 +527,8 @@ def test_the_padded_pass_for_gpus_gives_the_per_episode_logits():
 
 def test_recorded_features_are_the_encoders_features_of_the_replayed_frames():
     """PPO reuses what the rollout computed: replaying the recorded actions in a fresh environment
-    renders the same frames, and the frozen encoder gives them exactly the recorded features."""
+    renders the same frames, and the frozen encoder gives them the recorded features (to float
+    rounding: the rollout encodes a batch of its rows, here all frames at once)."""
     pol = _walker(3)
     eps = L.rollout(pol, [1_000_510, 1_000_511, 1_000_512], [1, 2, 3], 30, L.Config().delta, rows=2, record=True)
     for ep in eps:
@@ -532,7 +536,7 @@ def test_recorded_features_are_the_encoders_features_of_the_replayed_frames():
         frames = [env.reset(ep["seed"])[0]["rgb"]]
         for a in ep["actions"][:-1]:
             frames.append(env.step(int(a))[0]["rgb"])
-        assert np.array_equal(ep["feats"], pol.encode(np.stack(frames)).numpy())
+        np.testing.assert_allclose(ep["feats"], pol.encode(np.stack(frames)).numpy(), rtol=0, atol=1e-5)
 
 
 def _features(frames, seed=0):
@@ -639,7 +643,7 @@ def test_instruction_check_measures_p_stop_under_right_and_wrong_goals():
             for d in demos:
                 t = np.flatnonzero(d["actions"] == L.STOP)
                 prev = np.where(t > 0, d["actions"][t - 1], L.START)
-                x = pol.act.weight[prev] + pol.instr.weight[(d["cat"] + shift) % 6] + pol.slot.weight[L.SLOT_ACT]
+                x = pol.act.weight[prev] + pol.instr.weight[(d["cat"] + shift) % 6] + pol.slot.weight[pol.slot_act]
                 ps += torch.softmax(pol.head(pol.ln(x))[:, :4], -1)[:, L.STOP].tolist()
             p.append(np.mean(ps))
     assert got["right"] == pytest.approx(p[0], rel=1e-4) and got["wrong"] == pytest.approx(np.mean(p[1:]), rel=1e-4)
@@ -1085,6 +1089,8 @@ def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
 @pytest.mark.parametrize("argv, message", [
     (["--stage", "fly"], "invalid choice"), (["--delta", "1.5"], "out of range"), (["--no-such-flag"], "unrecognized"),
     (["--sigma", "0"], "out of range"), (["--kernel", "gaussian"], "invalid choice"), (["--heads", "5"], "divisible"),
+    (["--heads", "64"], "even width"), (["--strips", "3"], "strips of a multiple of 4"),
+    (["--strips", "32"], "strips of a multiple of 4"),
     (["--sigma", "nan"], "finite"), (["--lr", "inf"], "finite"),
 ])
 def test_bad_options_give_a_clear_error(argv, message, capsys):
