@@ -9,20 +9,32 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
 
     python longnav.py --stage sft     # encoder pretraining + imitation warm-up, on held-out houses
     python longnav.py --stage rl      # HAPO fine-tuning of the SFT checkpoint
-    python longnav.py --stage show    # pictures: the walks of demonstrator and policy, learning curves
+    python longnav.py --stage show    # pictures: the walks of demonstrator and policy, curves
     python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
     torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft and rl use
                                                         # every core by default: --ranks)
 
-Sections, in pipeline order: config (and data-parallel ranks), world, camera, environment,
-demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, loops, CLI. "Eq. (n)" refers
-to the paper's numbered equations.
+Reading guide: the paper's core first, in pipeline order, then one appendix of machinery (ranks
+and their launcher, caches and checkpoints, metrics, pictures, bench, CLI). A line implementing
+the paper's equation n says "Eq. (n)", with the equation written out above it. Where they live:
+    (1) a_t ~ pi(. | s_t)          rollout           (2) multi-turn history     Policy.step, KVCache
+    (3) A = G - V, G               hapo_advantages, discounted_returns
+    (4) leave-one-out kernel V     hapo_advantages   (9) the Gaussian kernel    hapo_advantages
+    (5) x_t = E(v_t), e = D(a)     Encoder, Policy.tokens
+    (6) f_t = m_t x_t, the mask    Pruner            (7) the state s_t          Policy.tokens
+    (8) sampling a_t               rollout           (10) L_IL                  il_loss, il_step
+    (11) J_HAPO                    ppo_terms, clipcov, ppo_loss, ppo_update (batch-normalised A:
+                                   hapo_advantages); Section IV-C's stages: stage_sft, stage_rl
+Read first (the core path): Policy, Pruner, rollout, hapo_advantages, ppo_terms, ppo_loss and
+rl_update, whose body is the paper's algorithm: rollout, buffer, HAPO advantages, PPO update.
 """
 import argparse
 import contextlib
 import copy
 import dataclasses
+import functools
 import hashlib
+import inspect
 import json
 import math
 import os
@@ -33,14 +45,13 @@ import time
 import zlib
 from collections import deque
 from dataclasses import dataclass, field
-import functools
 from functools import cached_property, lru_cache
 
 import numpy as np
 import pymunk
 import torch
+import torch.distributed as tdist
 import torch.nn as nn
-import torch.distributed as dist
 import torch.nn.functional as F
 
 # ============================================================================ config
@@ -59,142 +70,99 @@ class Config:
     out: str = _opt("runs", "run folder: demos, checkpoints, metrics, pictures")
     seed: int = _opt(0, "seed of the whole run (show: the episode to draw)", lo=0)
     device: str = _opt("auto", "auto (CUDA when present), cpu or cuda", ("auto", "cpu", "cuda"))
-    delta: float = _opt(0.995, "pruning threshold: a visual token is kept if max cosine < delta (1 keeps all)", lo=0.0, hi=1.0)
-    eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)", lo=1)
+    delta: float = _opt(0.995, "pruning threshold: a visual token is kept if max cosine < delta "
+                               "(1 keeps all)", lo=0.0, hi=1.0)
+    eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)",
+                              lo=1)
     # perception pretraining: the frozen vision encoder E
     views: int = _opt(40_000, "random training-house views the encoder is pretrained on", lo=1)
     pretrain_steps: int = _opt(1500, "encoder pretraining steps of 256 views", lo=1)
     # imitation warm-up (Section IV-C, appendix "SFT")
     demos: int = _opt(1000, "demonstrations generated on training houses", lo=1)
     sft_steps: int = _opt(6000, "imitation gradient steps", lo=1)
-    batch: int = _opt(4, "trajectories per imitation step (imitation is compute-bound: small batches, many steps)", lo=1)
+    batch: int = _opt(4, "trajectories per imitation step (imitation is compute-bound: small "
+                         "batches, many steps)", lo=1)
     lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
-    sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for stop bias) or random", ("uniform", "random"))
+    sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for "
+                                    "stop bias) or random", ("uniform", "random"))
     # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
     episodes: int = _opt(4000, "RL training episodes (the paper's budget)", lo=16)
-    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group), timestep (steps taken) "
-                                   "or distance (steps still to walk: the goal's geodesic distance / 0.25 m)", KERNELS)
-    sigma: float = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. 9)", lo=1e-3)
+    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group), "
+                                   "timestep (steps taken) or distance (steps still to walk: the "
+                                   "goal's geodesic distance / 0.25 m)", KERNELS)
+    sigma: float = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. 9)",
+                        lo=1e-3)
     gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
-    group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group)", lo=1, hi=16)
-    reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success (REINFORCE++ row)", ("dense", "sparse"))
+    group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group)",
+                           lo=1, hi=16)
+    reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success "
+                                "(REINFORCE++ row)", ("dense", "sparse"))
     rl_lr: float = _opt(1e-4, "RL learning rate", lo=0.0)
     ppo_epochs: int = _opt(1, "passes over each batch of 16 new trajectories", lo=1)
-    eval_every: int = _opt(0, "RL updates between held-out evaluations (0: only before and after)", lo=0)
-    ranks: int = _opt(0, "processes for sft and rl (torch.distributed data parallel): 0 = one per core, at most 4 "
-                         "(one per GPU on CUDA); 1 = a single process", lo=0, hi=4)
+    eval_every: int = _opt(0, "RL updates between held-out evaluations (0: only before and after)",
+                           lo=0)
+    ranks: int = _opt(0, "processes for sft and rl (torch.distributed data parallel): 0 = one per "
+                         "core, at most 4 (one per GPU on CUDA); 1 = a single process", lo=0, hi=4)
     # model (defaults sized for a CPU)
     d_model: int = _opt(64, "transformer width", lo=8)
     layers: int = _opt(2, "transformer blocks", lo=1)
-    heads: int = _opt(2, "attention heads (CPU flash attention is slow at heads 16 wide: 32 pays)", lo=1)
-    strips: int = _opt(4, "visual tokens per frame: the frame cut into this many column strips", lo=1)
+    heads: int = _opt(2, "attention heads (CPU flash attention is slow at heads 16 wide: 32 pays)",
+                      lo=1)
+    strips: int = _opt(4, "visual tokens per frame: the frame cut into this many column strips",
+                       lo=1)
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Config):
         p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
                        choices=f.metadata["choices"], help=f.metadata["help"])
     cfg = Config(**vars(p.parse_args(argv)))
     for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
-        v, lo, hi = getattr(cfg, f.name), f.metadata["lo"], f.metadata["hi"]
+        v = getattr(cfg, f.name)
+        lo = f.metadata["lo"]
+        hi = f.metadata["hi"]
+        flag = "--" + f.name.replace("_", "-")
         if isinstance(v, float) and not math.isfinite(v):
-            p.error(f"--{f.name.replace('_', '-')} {v} must be a finite number")
+            p.error(f"{flag} {v} must be a finite number")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
-            p.error(f"--{f.name.replace('_', '-')} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
+            p.error(f"{flag} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
     if cfg.d_model % cfg.heads or (cfg.d_model // cfg.heads) % 2:
-        p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads} into heads of an "
-                f"even width (RoPE turns pairs of channels)")
+        p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads} into heads of "
+                f"an even width (RoPE turns pairs of channels)")
     if IMG_W % cfg.strips or (IMG_W // cfg.strips) % 4:
-        p.error(f"--strips {cfg.strips} must cut the {IMG_W} columns into strips of a multiple of 4 "
-                f"columns (the encoder's 4 x 4 patches): 1, 2, 4, 8 or 16")
+        p.error(f"--strips {cfg.strips} must cut the {IMG_W} columns into strips of a multiple of "
+                f"4 columns (the encoder's 4 x 4 patches): 1, 2, 4, 8 or 16")
     if cfg.ranks > cfg.batch:
-        p.error(f"--ranks {cfg.ranks} needs --batch of at least as many trajectories (got {cfg.batch})")
+        p.error(f"--ranks {cfg.ranks} needs --batch of at least as many trajectories "
+                f"(got {cfg.batch})")
     return cfg
-
-
-# Data-parallel ranks (torch.distributed). Every rank runs this same program on its share of the
-# episodes and gradients; these helpers put the shares back together in rank order, so each rank
-# holds what one process would have held. One process: each is the identity.
-def rank():
-    return dist.get_rank() if dist.is_initialized() else 0
-
-
-def world():
-    return dist.get_world_size() if dist.is_initialized() else 1
-
-
-def share(items, sizes=None):
-    """This rank's share of a list: contiguous, rank 0 the first; or, given sizes, balanced: the
-    largest first, each to the rank with the least so far (no rank waits long on another)."""
-    if sizes is None:
-        cut = [len(items) * r // world() for r in range(world() + 1)]
-        return items[cut[rank()]:cut[rank() + 1]]
-    load, mine = [0] * world(), []
-    for i in sorted(range(len(items)), key=lambda i: -sizes[i]):
-        r = int(np.argmin(load))
-        load[r] += sizes[i]
-        mine += [items[i]] if r == rank() else []
-    return mine
-
-
-def gather(items, everywhere=True):
-    """The ranks' lists concatenated in rank order (the inverse of share), on every rank or on
-    rank 0 alone (None elsewhere: for data only rank 0 writes)."""
-    if world() == 1:
-        return items
-    parts = [None] * world()
-    if everywhere:
-        dist.all_gather_object(parts, items)
-    else:
-        dist.gather_object(items, parts if rank() == 0 else None, dst=0)
-    return [x for p in parts for x in p] if parts[0] is not None else None
-
-
-def all_cat(x):
-    """Rows of a tensor from every rank, concatenated in rank order, and where this rank's start."""
-    parts = gather([x.cpu()])
-    return torch.cat(parts).to(x.device), sum(len(p) for p in parts[:rank()])
-
-
-def total(x):
-    """A number summed over ranks."""
-    return sum(gather([x]))
-
-
-def sync(module, grads=False):
-    """grads: sum every rank's gradients (each rank's loss is its share of the batch's sum, so the
-    sum is one process's gradient of the whole batch); else give every rank rank 0's weights."""
-    if world() == 1:
-        return
-    ps = [p for p in module.parameters() if p.requires_grad or not grads]
-    flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).ravel() if grads else p.data.ravel() for p in ps])
-    dist.all_reduce(flat) if grads else dist.broadcast(flat, 0)
-    for p, v in zip(ps, flat.split([p.numel() for p in ps])):
-        if grads:
-            p.grad = v.view_as(p).clone()
-        else:
-            p.data.copy_(v.view_as(p))
 
 
 # ============================================================================ world
 # The paper's task constants (Habitat ObjectNav defaults, Section V and appendix).
 ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
 STOP, FORWARD, LEFT, RIGHT = range(4)
-STEP_M, TURN_DEG, AGENT_R, CAM_H, HFOV_DEG = 0.25, 30, 0.18, 0.88, 79.0
-SUCCESS_M, EVAL_STEPS, RL_STEPS = 1.0, 500, 350
-SLACK, SPL_BONUS = 0.01, 2.5
+STEP_M, TURN_DEG = 0.25, 30                  # a forward step (m), a turn (degrees)
+AGENT_R, CAM_H, HFOV_DEG = 0.18, 0.88, 79.0  # the agent's radius, camera height (m), field of view
+SUCCESS_M = 1.0                              # success: STOP this near the target (geodesic, m)
+EVAL_STEPS, RL_STEPS = 500, 350              # step budgets: evaluation, RL training
+SLACK, SPL_BONUS = 0.01, 2.5                 # dense reward: cost per step, final bonus x SPL
 # Our house: a grid of square rooms, double walls (one per room, so each side shows its room's
 # colour), a 1 m doorway in the middle of a shared wall.
-ROOM_M, WALL_R, WALL_H, DOOR_M, CELL = 4.0, 0.05, 2.5, 1.0, 0.25
+ROOM_M, WALL_R, WALL_H, DOOR_M = 4.0, 0.05, 2.5, 1.0   # room side, wall radius and height, door
+CELL = 0.25                     # the occupancy grid's cells (m)
 GRID_SIZES = (3, 4, 5)          # rows and cols each drawn from these
-EXTRA_DOOR = 0.25            # chance of a door on an edge outside the spanning tree (loops)
-FAR_STARTS, FAR_QUANTILE = 0.5, 0.85  # half the episodes: the farthest category, from 85 %+ of its reach
-TRAIN_SEEDS, EVAL_SEEDS, CHECK_SEEDS = 1_000_000, 0, 500_000  # episode seeds: training from 10^6 up,
-#                                           evaluation from 0 up, the SFT instruction check from 500,000
+EXTRA_DOOR = 0.25               # chance of a door on an edge outside the spanning tree (loops)
+FAR_STARTS, FAR_QUANTILE = 0.5, 0.85  # half the episodes: the farthest category, from 85 %+ of
+#                                       its reach
+TRAIN_SEEDS, EVAL_SEEDS, CHECK_SEEDS = 1_000_000, 0, 500_000  # episode seeds: training from 10^6
+#                            up, evaluation from 0 up, the SFT instruction check from 500,000
 
 CATEGORIES = ("bed", "sofa", "tv_monitor", "plant", "chair", "toilet")  # the paper's six (HM3D)
-OBJECTS = {  # colour, footprint along x wall-parallel and depth (m), height (m); last five are distractors
+# colour, footprint along x wall-parallel and depth (m), height (m); the last five are distractors
+OBJECTS = {
     "bed": ((215, 40, 40), (1.4, 1.0), 0.6), "sofa": ((40, 70, 225), (1.4, 0.6), 0.9),
     "tv_monitor": ((25, 25, 25), (0.9, 0.3), 1.3), "plant": ((30, 210, 60), (0.4, 0.4), 1.2),
     "chair": ((250, 145, 0), (0.5, 0.5), 0.9), "toilet": ((250, 250, 250), (0.45, 0.6), 0.8),
@@ -203,17 +171,22 @@ OBJECTS = {  # colour, footprint along x wall-parallel and depth (m), height (m)
     "shelf": ((150, 95, 55), (1.0, 0.35), 2.0),
 }
 ROOM_TYPES = {  # wall colour and what usually stands there: the semantic prior a searcher exploits
-    "bedroom": ((150, 115, 200), {"bed": .9, "tv_monitor": .25, "chair": .3, "plant": .15, "cabinet": .6}),
+    "bedroom": ((150, 115, 200),
+                {"bed": .9, "tv_monitor": .25, "chair": .3, "plant": .15, "cabinet": .6}),
     "bathroom": ((80, 170, 205), {"toilet": .95, "plant": .15, "bathtub": .7}),
-    "living_room": ((205, 115, 85), {"sofa": .9, "tv_monitor": .7, "plant": .5, "chair": .2, "table": .6}),
+    "living_room": ((205, 115, 85),
+                    {"sofa": .9, "tv_monitor": .7, "plant": .5, "chair": .2, "table": .6}),
     "kitchen": ((225, 205, 85), {"chair": .6, "plant": .2, "counter": .9, "table": .4}),
     "dining_room": ((135, 180, 105), {"chair": .9, "plant": .35, "table": .9}),
-    "office": ((165, 165, 165), {"chair": .8, "tv_monitor": .4, "plant": .25, "sofa": .15, "shelf": .8}),
+    "office": ((165, 165, 165),
+               {"chair": .8, "tv_monitor": .4, "plant": .25, "sofa": .15, "shelf": .8}),
     "hallway": ((200, 185, 160), {"plant": .35, "shelf": .3}),
 }
-CHECK_P, CHECK_M, CHECKS = 0.5, 2.5, 2  # the demonstrator may walk up to a non-target object this near, twice
-STRAY = 0.08  # chance per room of one target-category object regardless of priors (priors help, not decide)
-WALLS, OBJS, AGENT = 1, 2, 4  # pymunk collision categories: rays query walls and objects separately
+CHECK_P, CHECK_M, CHECKS = 0.5, 2.5, 2  # the demonstrator may walk up to a non-target object
+#                                         this near, twice
+STRAY = 0.08  # chance per room of one target-category object regardless of priors (priors help,
+#               not decide)
+WALLS, OBJS, AGENT = 1, 2, 4  # pymunk collision categories: rays query walls and objects apart
 
 
 @dataclass(frozen=True)
@@ -229,7 +202,7 @@ class Obj:
 class House:
     rows: int
     cols: int
-    types: tuple      # room type per room, row-major (room r is at row r // cols, column r % cols)
+    types: tuple      # room type per room, row-major (room r is at row r // cols, col r % cols)
     doors: tuple      # (room a, room b) pairs
     walls: tuple      # (x0, y0, x1, y1, room) segments of radius WALL_R
     objects: tuple    # Obj
@@ -247,15 +220,20 @@ class House:
         object". Of the ends, only those no other wall shares (door jambs), each with its wall:
         the rest are room corners, whose outer quarter no ray from inside a room can reach."""
         box, radius = self.boxes
-        half = box[:, 2:] + radius[:, None] * (box[:, 2:] == 0)   # widen a segment across itself
+        half = box[:, 2:] + radius[:, None] * (box[:, 2:] == 0)  # widen a segment across itself
         w = np.array([s[:4] for s in self.walls], float).reshape(-1, 4)
-        paint = ([2 * list(ROOM_TYPES).index(self.types[s[4]]) + (s[0] == s[2]) for s in self.walls]
-                 + [2 * len(ROOM_TYPES) + list(OBJECTS).index(o.cat) for o in self.objects] + [-1])
-        ends, owner = np.concatenate([w[:, :2], w[:, 2:]]), np.tile(np.arange(len(w)), 2)
+        rooms = list(ROOM_TYPES)
+        paint = ([2 * rooms.index(self.types[s[4]]) + (s[0] == s[2]) for s in self.walls]
+                 + [2 * len(ROOM_TYPES) + list(OBJECTS).index(o.cat) for o in self.objects]
+                 + [-1])
+        ends = np.concatenate([w[:, :2], w[:, 2:]])
+        owner = np.tile(np.arange(len(w)), 2)
         _, where, count = np.unique(ends, axis=0, return_inverse=True, return_counts=True)
         jamb = count[where.ravel()] == 1
-        lo, hi = (box[:, :2] - half).T, (box[:, :2] + half).T
-        corners = np.array([[lo[0], hi[0], lo[0], hi[0]], [lo[1], lo[1], hi[1], hi[1]]])  # (2, 4, solids)
+        lo = (box[:, :2] - half).T
+        hi = (box[:, :2] + half).T
+        corners = np.array([[lo[0], hi[0], lo[0], hi[0]],
+                            [lo[1], lo[1], hi[1], hi[1]]])  # (2, 4, solids)
         return lo, hi, corners, ends[jamb].T, owner[jamb], np.array(paint)
 
     @cached_property
@@ -265,7 +243,8 @@ class House:
         w = np.array([s[:4] for s in self.walls], float).reshape(-1, 4)
         walls = np.concatenate([(w[:, :2] + w[:, 2:]) / 2, np.abs(w[:, 2:] - w[:, :2]) / 2], 1)
         objs = np.array([(o.x, o.y, o.hx, o.hy) for o in self.objects], float).reshape(-1, 4)
-        return np.concatenate([walls, objs]), np.r_[np.full(len(walls), WALL_R), np.zeros(len(objs))]
+        radii = np.r_[np.full(len(walls), WALL_R), np.zeros(len(objs))]
+        return np.concatenate([walls, objs]), radii
 
     def room_center(self, r):
         return ((r % self.cols) + 0.5) * ROOM_M, ((r // self.cols) + 0.5) * ROOM_M
@@ -274,9 +253,11 @@ class House:
 def make_house(rng):
     """A random house: a spanning tree of doors over a grid of rooms plus extra doors (loops),
     typed rooms, and furniture against the walls placed with room-type priors."""
-    rows, cols = int(rng.choice(GRID_SIZES)), int(rng.choice(GRID_SIZES))
+    rows = int(rng.choice(GRID_SIZES))
+    cols = int(rng.choice(GRID_SIZES))
     n = rows * cols
-    edges = [(r, r + 1) for r in range(n) if r % cols < cols - 1] + [(r, r + cols) for r in range(n - cols)]
+    edges = ([(r, r + 1) for r in range(n) if r % cols < cols - 1]
+             + [(r, r + cols) for r in range(n - cols)])
     parent = list(range(n))
 
     def root(a):
@@ -295,13 +276,17 @@ def make_house(rng):
     types = base + list(rng.choice(list(ROOM_TYPES), n - len(base)))
     types = tuple(str(types[k]) for k in rng.permutation(n))
 
-    walls, objects = [], []
+    walls = []
+    objects = []
     for r in range(n):
         x0, y0 = (r % cols) * ROOM_M, (r // cols) * ROOM_M
-        x1, y1, w = x0 + ROOM_M, y0 + ROOM_M, WALL_R
+        x1, y1 = x0 + ROOM_M, y0 + ROOM_M
+        w = WALL_R
         sides = {  # inset wall line, and the neighbour room sharing it
-            "S": ((x0 + w, y0 + w), (x1 - w, y0 + w), r - cols), "N": ((x0 + w, y1 - w), (x1 - w, y1 - w), r + cols),
-            "W": ((x0 + w, y0 + w), (x0 + w, y1 - w), r - 1), "E": ((x1 - w, y0 + w), (x1 - w, y1 - w), r + 1)}
+            "S": ((x0 + w, y0 + w), (x1 - w, y0 + w), r - cols),
+            "N": ((x0 + w, y1 - w), (x1 - w, y1 - w), r + cols),
+            "W": ((x0 + w, y0 + w), (x0 + w, y1 - w), r - 1),
+            "E": ((x1 - w, y0 + w), (x1 - w, y1 - w), r + 1)}
         door_sides = []
         for s, (a, b, nb) in sides.items():
             if (min(r, nb), max(r, nb)) in doors:
@@ -309,7 +294,8 @@ def make_house(rng):
                 m = ((a[0] + b[0]) / 2, (a[1] + b[1]) / 2)
                 h = DOOR_M / 2
                 ax, ay = (h, 0) if s in "SN" else (0, h)
-                walls += [(a[0], a[1], m[0] - ax, m[1] - ay, r), (m[0] + ax, m[1] + ay, b[0], b[1], r)]
+                walls += [(a[0], a[1], m[0] - ax, m[1] - ay, r),
+                          (m[0] + ax, m[1] + ay, b[0], b[1], r)]
             else:
                 walls.append((a[0], a[1], b[0], b[1], r))
         wishes = [c for c, p in ROOM_TYPES[types[r]][1].items() if rng.random() < p]
@@ -327,7 +313,8 @@ def make_house(rng):
 def _place(rng, cat, room, door_sides, others):
     """Put a box against a random wall of the room, clear of doorways and other furniture."""
     x0, y0, x1, y1 = room
-    (lw, ld), inner = OBJECTS[cat][1], 2 * WALL_R + 0.02
+    lw, ld = OBJECTS[cat][1]
+    inner = 2 * WALL_R + 0.02
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     for _ in range(20):
         s = "SNWE"[rng.integers(4)]
@@ -335,7 +322,9 @@ def _place(rng, cat, room, door_sides, others):
         # along the wall: flush into a corner, or at least 0.45 m from the side walls, never a gap
         # the 0.36 m wide agent could wedge itself into
         h, lo, hi = (hx, x0, x1) if s in "SN" else (hy, y0, y1)
-        u = rng.choice([lo + inner + h, hi - inner - h, rng.uniform(lo + inner + h + 0.45, hi - inner - h - 0.45)], p=[.2, .2, .6])
+        spots = [lo + inner + h, hi - inner - h,
+                 rng.uniform(lo + inner + h + 0.45, hi - inner - h - 0.45)]
+        u = rng.choice(spots, p=[.2, .2, .6])
         if s in "SN":
             x, y = u, (y0 + inner + hy if s == "S" else y1 - inner - hy)
         else:
@@ -376,7 +365,8 @@ class Grid:
     geodesic distance fields on it (8-connected Dijkstra as a vectorised wavefront). The field is
     exact along the 8 grid directions; elsewhere it overestimates, by at most 1 / cos(22.5 deg) in
     the open and up to ~25 % on a steep approach to a doorway (0.25 m cells)."""
-    NEIGH = [(dy, dx, math.hypot(dy, dx) * CELL) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+    NEIGH = [(dy, dx, math.hypot(dy, dx) * CELL)
+             for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
 
     def __init__(self, house):
         self.house = house
@@ -386,9 +376,11 @@ class Grid:
         self.centers = np.stack([cx, cy], -1)                        # (ny, nx, 2)
         self.free = surface_distance(self.centers, *house.boxes, AGENT_R) >= AGENT_R
         # a diagonal move passes closest to solids at its midpoint, a cell corner: it must fit there
-        corners = np.stack(np.meshgrid(np.arange(self.nx + 1) * CELL, np.arange(self.ny + 1) * CELL), -1)
+        corners = np.stack(np.meshgrid(np.arange(self.nx + 1) * CELL,
+                                       np.arange(self.ny + 1) * CELL), -1)
         corner_free = surface_distance(corners, *house.boxes, AGENT_R) >= AGENT_R
-        f, self.steps = np.pad(self.free, 1), []  # per neighbour: its cost where the move is allowed
+        f = np.pad(self.free, 1)
+        self.steps = []  # per neighbour: its cost where the move is allowed
         for dy, dx, cost in self.NEIGH:
             ok = self.free & f[1 + dy:1 + dy + self.ny, 1 + dx:1 + dx + self.nx]
             if dy and dx:
@@ -397,11 +389,16 @@ class Grid:
 
     def field(self, seeds):
         """Geodesic distance (m) to the nearest seed; seeds: (..., ny, nx) initial values, inf
-        elsewhere. Leading dimensions are independent fields, relaxed together (one numpy op each)."""
+        elsewhere. Leading dimensions are independent fields, relaxed together (one numpy op
+        each)."""
+        # d is a view into the interior of the padded p: writing d writes p, so each sweep's
+        # shifted windows of p read the neighbours' latest values, and p's border of inf (never
+        # written) stands for "off the grid" without a bounds check
         p = np.full(seeds.shape[:-2] + (self.ny + 2, self.nx + 2), np.inf)
         d = p[..., 1:-1, 1:-1]
         d[...] = np.where(self.free, seeds, np.inf)
-        new, tmp = d.copy(), np.empty_like(d)
+        new = d.copy()
+        tmp = np.empty_like(d)
         while True:
             for dy, dx, cost in self.steps:
                 np.add(p[..., 1 + dy:1 + dy + self.ny, 1 + dx:1 + dx + self.nx], cost, out=tmp)
@@ -413,8 +410,8 @@ class Grid:
     def field_to(self, pts, reach=0.0):
         """Field seeded at free cells within reach + 1.5 cells of any point, with their distance."""
         pts = np.asarray(pts, float).reshape(-1, 2)
-        dist = np.sqrt(((self.centers[None] - pts[:, None, None]) ** 2).sum(-1)).min(0)
-        return self.field(np.where(dist <= reach + 1.5 * CELL, dist, np.inf))
+        near = np.sqrt(((self.centers[None] - pts[:, None, None]) ** 2).sum(-1)).min(0)
+        return self.field(np.where(near <= reach + 1.5 * CELL, near, np.inf))
 
     def lookup(self, fld, pts):
         """Continuous geodesic distance at points (N, 2): min over the 3x3 free cells around each
@@ -423,7 +420,8 @@ class Grid:
         jx = np.floor(pts[:, :1] / CELL).astype(int) + _OFF[0]
         jy = np.floor(pts[:, 1:] / CELL).astype(int) + _OFF[1]
         inside = (jx >= 0) & (jx < self.nx) & (jy >= 0) & (jy < self.ny)
-        jx, jy = np.minimum(np.maximum(jx, 0), self.nx - 1), np.minimum(np.maximum(jy, 0), self.ny - 1)
+        jx = np.minimum(np.maximum(jx, 0), self.nx - 1)
+        jy = np.minimum(np.maximum(jy, 0), self.ny - 1)
         v = np.where(inside, fld[jy, jx], np.inf)
         return (v + np.sqrt(((self.centers[jy, jx] - pts[:, None]) ** 2).sum(-1))).min(1)
 
@@ -432,36 +430,38 @@ def goal_fields(grid, house, cats):
     """Per category, the geodesic distance through free space to the surface of its nearest object:
     seeds are the free cells touching an instance, seeded with their straight distance to it."""
     box, radius = house.boxes
-    n_walls, seeds = len(house.walls), []
+    n_walls = len(house.walls)
+    seeds = []
     for cat in cats:
         mine = np.r_[np.zeros(n_walls, bool), [o.cat == cat for o in house.objects]]
-        dist = surface_distance(grid.centers, box[mine], radius[mine], AGENT_R + 1.5 * CELL)
-        seeds.append(np.where(dist <= AGENT_R + 1.5 * CELL, dist, np.inf))
+        near = surface_distance(grid.centers, box[mine], radius[mine], AGENT_R + 1.5 * CELL)
+        seeds.append(np.where(near <= AGENT_R + 1.5 * CELL, near, np.inf))
     return grid.field(np.stack(seeds))
 
 
 class Body:
     """The physical agent: a pymunk dynamic disc of radius AGENT_R that slides along walls.
 
-    Setting a dynamic body's velocity once and stepping tunnels through walls (REFERENCE.md), so the
-    velocity is set inside ``velocity_func`` on every physics sub-step, after the solver's previous
-    contact impulses, and one move is split into sub-steps of 5 cm (under the 0.23 m wall+agent
-    radii). Chipmunk integrates positions before velocities, so a move runs SUBSTEPS + 1 steps with
-    the velocity zeroed for the last: the agent then travels exactly STEP_M in free space. A contact
+    Setting a dynamic body's velocity once and stepping tunnels through walls, so the velocity is
+    set inside ``velocity_func`` on every physics sub-step, after the solver's previous contact
+    impulses, and one move is split into sub-steps of 5 cm (under the 0.23 m wall+agent radii).
+    Chipmunk integrates positions before velocities, so a move runs SUBSTEPS + 1 steps with the
+    velocity zeroed for the last: the agent then travels exactly STEP_M in free space. A contact
     found only after a sub-step overlaps by up to 5 cm; zero-velocity steps follow until the
     solver has pushed the agent out (no overlap deeper than 2 mm)."""
     SUBSTEPS, DT = 5, 0.02
 
     def __init__(self, house):
         self.space = pymunk.Space()
-        self.space.collision_slop, self.space.collision_bias = 1e-3, 1e-30  # mm slop, stiff push-out
+        self.space.collision_slop, self.space.collision_bias = 1e-3, 1e-30  # mm slop, stiff
         self.rays = house.rays  # the same solids as the camera sees them
         for x0, y0, x1, y1, room in house.walls:
             s = pymunk.Segment(self.space.static_body, (x0, y0), (x1, y1), WALL_R)
             s.filter, s.friction = pymunk.ShapeFilter(categories=WALLS), 0.0
             self.space.add(s)
         for o in house.objects:
-            v = [(o.x - o.hx, o.y - o.hy), (o.x + o.hx, o.y - o.hy), (o.x + o.hx, o.y + o.hy), (o.x - o.hx, o.y + o.hy)]
+            v = [(o.x - o.hx, o.y - o.hy), (o.x + o.hx, o.y - o.hy),
+                 (o.x + o.hx, o.y + o.hy), (o.x - o.hx, o.y + o.hy)]
             s = pymunk.Poly(self.space.static_body, v)
             s.filter, s.friction = pymunk.ShapeFilter(categories=OBJS), 0.0
             self.space.add(s)
@@ -469,7 +469,8 @@ class Body:
         disc = pymunk.Circle(self.body, AGENT_R)
         disc.filter, disc.friction = pymunk.ShapeFilter(categories=AGENT), 0.0
         self._v = pymunk.Vec2d(0, 0)
-        self.body.velocity_func = lambda body, gravity, damping, dt: setattr(body, "velocity", self._v)
+        self.body.velocity_func = lambda body, gravity, damping, dt: setattr(body, "velocity",
+                                                                             self._v)
         self.space.add(self.body, disc)
         self.heading = 0  # in units of TURN_DEG, counter-clockwise from +x: turns stay exact
 
@@ -478,7 +479,8 @@ class Body:
         return float(self.body.position.x), float(self.body.position.y)
 
     def place(self, x, y, heading):
-        self.body.position, self.body.velocity, self.heading = (x, y), (0, 0), heading % (360 // TURN_DEG)
+        self.body.position, self.body.velocity = (x, y), (0, 0)
+        self.heading = heading % (360 // TURN_DEG)
         self.space.reindex_shapes_for_body(self.body)
 
     def act(self, a):
@@ -486,13 +488,14 @@ class Body:
             self.heading = (self.heading + (1 if a == LEFT else -1)) % (360 // TURN_DEG)
         elif a == FORWARD:
             th = math.radians(self.heading * TURN_DEG)
-            self._v = pymunk.Vec2d(math.cos(th), math.sin(th)) * (STEP_M / (self.SUBSTEPS * self.DT))
+            speed = STEP_M / (self.SUBSTEPS * self.DT)
+            self._v = pymunk.Vec2d(math.cos(th), math.sin(th)) * speed
             for k in range(self.SUBSTEPS + 1):
                 if k == self.SUBSTEPS:
                     self._v = pymunk.Vec2d(0, 0)
                 self.space.step(self.DT)
             for _ in range(20):  # a contact found in the last sub-steps: let the solver push out
-                if self.depth() < 2 * self.space.collision_slop:  # the solver leaves the slop itself
+                if self.depth() < 2 * self.space.collision_slop:  # the solver leaves the slop
                     break
                 self.space.step(self.DT)
             self.body.velocity = (0, 0)
@@ -500,28 +503,37 @@ class Body:
     def depth(self):
         """Deepest current overlap of the agent with any solid (m)."""
         deepest = [0.0]
-        self.body.each_arbiter(lambda arb: deepest.append(max([-p.distance for p in arb.contact_point_set.points] + [0.0])))
+
+        def overlap(arb):
+            deepest.append(max([-p.distance for p in arb.contact_point_set.points] + [0.0]))
+        self.body.each_arbiter(overlap)
         return max(deepest)
 
 
 # ============================================================================ camera
-IMG_H, IMG_W = 48, 64  # 64 rays (one per column) keep the camera cheap; 4:3 as Habitat's 640 x 480,
-#                        whose 63 deg vertical view keeps low furniture in sight at stopping distance
+# 64 rays (one per column) keep the camera cheap; 4:3 as Habitat's 640 x 480, whose 63 deg
+# vertical view keeps low furniture in sight at stopping distance
+IMG_H, IMG_W = 48, 64
 FOCAL = (IMG_W / 2) / math.tan(math.radians(HFOV_DEG) / 2)           # pixels, pinhole camera
 COL_ANGLES = np.arctan((IMG_W / 2 - (np.arange(IMG_W) + 0.5)) / FOCAL)  # column 0 looks left
-CEILING, FLOOR = np.array([205, 200, 190.0]), np.array([95, 85, 75.0])
-_ROWS, _COS = np.arange(IMG_H)[:, None] + 0.5, np.cos(COL_ANGLES)
-_BACKGROUND = np.where(_ROWS < IMG_H / 2, CEILING, FLOOR)[:, None, :].repeat(IMG_W, 1).astype(np.uint8)
+CEILING = np.array([205, 200, 190.0])
+FLOOR = np.array([95, 85, 75.0])
+_ROWS = np.arange(IMG_H)[:, None] + 0.5
+_COS = np.cos(COL_ANGLES)
+_BACKGROUND = np.where(_ROWS < IMG_H / 2, CEILING, FLOOR)[:, None, :]
+_BACKGROUND = _BACKGROUND.repeat(IMG_W, 1).astype(np.uint8)
 # the camera's colours: per room type its wall colour, then 0.8 of it for walls facing +-x (a
 # shading cue for orientation); then per object category its colour; HEIGHTS alike
 PALETTE = np.array([f * np.array(c, float) for c, _ in ROOM_TYPES.values() for f in (1.0, 0.8)]
                    + [c for c, _, _ in OBJECTS.values()] + [(0, 0, 0)], float)
 HEIGHTS = np.array([0.0] * 2 * len(ROOM_TYPES) + [h for _, _, h in OBJECTS.values()] + [0.0])
+_HEADINGS = np.radians(np.arange(0, 360, TURN_DEG))
 _RAYS = np.stack([np.stack([np.cos(th + COL_ANGLES), np.sin(th + COL_ANGLES)], 1)  # per heading;
-                  for th in np.radians(np.arange(0, 360, TURN_DEG))])       # never axis-parallel
+                  for th in _HEADINGS])                                   # never axis-parallel
 _INV = 1 / _RAYS
-_EDGES = np.stack([np.stack([np.sin(th + COL_ANGLES[[0, -1]]), -np.cos(th + COL_ANGLES[[0, -1]])], 1) * [[-1], [1]]
-                   for th in np.radians(np.arange(0, 360, TURN_DEG))])  # outward normals of the outer rays
+_OUTER = COL_ANGLES[[0, -1]]
+_EDGES = np.stack([np.stack([np.sin(th + _OUTER), -np.cos(th + _OUTER)], 1) * [[-1], [1]]
+                   for th in _HEADINGS])  # outward normals of the outer rays
 _BOTH = pymunk.ShapeFilter(mask=WALLS | OBJS)
 
 
@@ -540,43 +552,59 @@ def render(body, house):
     per column (the test file checks each column against those queries): the nearest wall of each
     ray, and the nearest object if nearer, so an object shorter than the wall shows the wall above
     it. Slice heights use the perpendicular distance (no fish-eye)."""
-    (x, y), (lo, hi, corners, ends, jamb_of, paint), n = body.pos, body.rays, len(house.walls)
-    d, inv, edges = _RAYS[body.heading], _INV[body.heading], _EDGES[body.heading]
-    # only solids not wholly outside one edge of the field of view (a wedge under 180 deg) can be hit
-    cx, cy = corners[0] - x, corners[1] - y                                     # (4, solids)
-    outside = [(cx * e[0] + cy * e[1] > 0).all(0) for e in edges]              # all 4 corners beyond
+    x, y = body.pos
+    lo, hi, corners, ends, jamb_of, paint = body.rays
+    n = len(house.walls)
+    d, inv, edges = _RAYS[body.heading], _INV[body.heading], _EDGES[body.heading]  # its rays
+    # only solids not wholly outside one edge of the field of view (a wedge under 180 deg) can be
+    # hit
+    cx, cy = corners[0] - x, corners[1] - y                                    # (4, solids)
+    outside = [(cx * e[0] + cy * e[1] > 0).all(0) for e in edges]             # all 4 corners beyond
     near = np.nonzero(~(outside[0] | outside[1]))[0]
     walls, objs = near[near < n], near[near >= n]
     # rectangles, by slabs: a ray enters a box where it has entered both its x and its y extent
-    ax, bx = (lo[0, near] - x) * inv[:, :1], (hi[0, near] - x) * inv[:, :1]   # (W, near solids)
+    ax, bx = (lo[0, near] - x) * inv[:, :1], (hi[0, near] - x) * inv[:, :1]  # (W, near solids)
     ay, by = (lo[1, near] - y) * inv[:, 1:], (hi[1, near] - y) * inv[:, 1:]
     t_in = np.maximum(np.minimum(ax, bx), np.minimum(ay, by))
     t_out = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
     t = np.where((t_out >= t_in) & (t_out > 0), np.maximum(t_in, 0), np.inf)
     # the walls' rounded ends: discs of radius WALL_R, the nearer of a ray's two crossings
     ex, ey = ends[0] - x, ends[1] - y
-    jambs = np.nonzero(np.all([ex * e[0] + ey * e[1] < WALL_R for e in edges], 0))[0]   # a disc within reach
+    reach = np.all([ex * e[0] + ey * e[1] < WALL_R for e in edges], 0)     # a disc within reach
+    jambs = np.nonzero(reach)[0]
     ex, ey = ex[jambs], ey[jambs]
     b = d[:, :1] * ex + d[:, 1:] * ey                                         # (W, ends)
     q = b * b - (ex * ex + ey * ey - WALL_R ** 2)
     disc = np.where((q >= 0) & (b >= 0), b - np.sqrt(np.abs(q)), np.inf)
     wall_t = np.concatenate([t[:, :len(walls)], disc], 1)                     # a jamb as its wall
     obj_t = np.concatenate([t[:, len(walls):], np.full((IMG_W, 1), np.inf)], 1)  # last: no object
-    wi, oi, cols = wall_t.argmin(1), obj_t.argmin(1), np.arange(IMG_W)
+    wi = wall_t.argmin(1)
+    oi = obj_t.argmin(1)
+    cols = np.arange(IMG_W)
     wall_d, obj_d = wall_t[cols, wi], obj_t[cols, oi]
-    wi, oi = np.concatenate([walls, jamb_of[jambs]])[wi], np.append(objs, len(paint) - 1)[oi] - n  # solid indices
+    # from a column's nearest candidate back to the solid's index in the house: the candidates
+    # were the near walls and then the jambs' walls; the near objects and then "no object" (the
+    # last paint row), counted from the first object
+    wi = np.concatenate([walls, jamb_of[jambs]])[wi]
+    oi = np.append(objs, len(paint) - 1)[oi] - n
     obj_c = np.where(obj_d < wall_d, paint[n + oi], -1)
     c = np.nonzero(obj_c >= 0)[0]
     idx = oi[c].tolist()
-    seen = list(zip([house.objects[i].cat for i in idx], (x + obj_d[c] * d[c, 0]).tolist(), (y + obj_d[c] * d[c, 1]).tolist(), idx))
+    hit_x = (x + obj_d[c] * d[c, 0]).tolist()
+    hit_y = (y + obj_d[c] * d[c, 1]).tolist()
+    seen = list(zip([house.objects[i].cat for i in idx], hit_x, hit_y, idx))
     wall_z = np.maximum(wall_d * _COS, 1e-3)                                  # perpendicular depth
     obj_z = np.where(obj_c >= 0, obj_d, np.inf) * _COS
     wall_c = paint[wi]
-    wall_rgb, obj_rgb, obj_h = PALETTE[wall_c], PALETTE[obj_c], HEIGHTS[obj_c]
-    img = _BACKGROUND                                         # then each column's wall, then object slice
+    wall_rgb = PALETTE[wall_c]
+    obj_rgb = PALETTE[obj_c]
+    obj_h = HEIGHTS[obj_c]
+    img = _BACKGROUND                                   # then each column's wall, then object slice
     for z, h, rgb in ((wall_z, WALL_H, wall_rgb), (obj_z, obj_h, obj_rgb)):
-        top, bot = IMG_H / 2 - FOCAL * (h - CAM_H) / z, IMG_H / 2 + FOCAL * CAM_H / z
-        img = np.where(((_ROWS >= top) & (_ROWS < bot))[..., None], (rgb * shade(z)[:, None]).astype(np.uint8), img)
+        top = IMG_H / 2 - FOCAL * (h - CAM_H) / z
+        bot = IMG_H / 2 + FOCAL * CAM_H / z
+        colour = (rgb * shade(z)[:, None]).astype(np.uint8)
+        img = np.where(((_ROWS >= top) & (_ROWS < bot))[..., None], colour, img)
     n_walls = 2 * len(ROOM_TYPES)
     labels = np.stack([np.where(obj_c >= 0, obj_c - n_walls, -1), wall_c // 2, obj_z, wall_z], 1)
     return img, seen, labels
@@ -598,7 +626,8 @@ def episode(seed):
     goals = goal_fields(grid, house, cats)
     reach = np.where(np.isfinite(goals), goals, 0).max(axis=(1, 2))
     k = int(np.argmax(reach))
-    cat, goal = cats[k], goals[k]
+    cat = cats[k]
+    goal = goals[k]
     ok = np.argwhere(np.isfinite(goal) & (goal > SUCCESS_M + 0.5))
     if far:
         ok = ok[goal[tuple(ok.T)] >= FAR_QUANTILE * reach[k]]
@@ -618,14 +647,15 @@ def episode(seed):
 
 def greedy_action(body, grid, fld, stop_within):
     """One step down a geodesic field: FORWARD if facing the best of the 12 headings (the one whose
-    0.25 m step lands on the lowest value, among steps the agent's disc sweeps freely), else turn towards
-    it; STOP inside the radius, or inside the success radius when no step gets closer."""
+    0.25 m step lands on the lowest value, among steps the agent's disc sweeps freely), else turn
+    towards it; STOP inside the radius, or inside the success radius when no step gets closer."""
     x, y = body.pos
     here = grid.lookup(fld, (x, y))[0]
     n = 360 // TURN_DEG
     th = np.radians(np.arange(n) * TURN_DEG)
     pts = np.stack([x + STEP_M * np.cos(th), y + STEP_M * np.sin(th)], 1)
-    fits = [body.space.segment_query_first((x, y), p, AGENT_R - 0.01, _BOTH) is None for p in pts.tolist()]
+    query = body.space.segment_query_first
+    fits = [query((x, y), p, AGENT_R - 0.01, _BOTH) is None for p in pts.tolist()]
     v = np.where(fits, grid.lookup(fld, pts), np.inf)  # a swept disc: the physics says if it fits
     if here <= stop_within or (here < SUCCESS_M - 0.1 and v.min() >= here):
         return STOP
@@ -654,9 +684,10 @@ class NavEnv:
         self.house, self.grid, self.category, self.goal, start, self.oracle = episode(seed)
         self.body = Body(self.house)
         self.body.place(*start)
-        self.steps, self.path, self.done, self.success = 0, 0.0, False, False
+        self.steps, self.path, self.done, self.success = 0, 0.0, False, False  # a new episode
         self.d = float(self.grid.lookup(self.goal, self.body.pos)[0])
-        self.l = self.d - SUCCESS_M  # shortest path into the success region (Habitat: to a goal view point)
+        # the shortest path into the success region (Habitat: to a goal view point)
+        self.l = self.d - SUCCESS_M
         return self._obs(), self._info()
 
     def _obs(self):
@@ -681,23 +712,29 @@ class NavEnv:
         before = self.body.pos
         self.body.act(int(action))
         self.path += math.dist(before, self.body.pos)
-        d_prev, self.d = self.d, float(self.grid.lookup(self.goal, self.body.pos)[0])
+        d_prev = self.d
+        self.d = float(self.grid.lookup(self.goal, self.body.pos)[0])
         if not math.isfinite(self.d):  # squeezed into a gap narrower than a grid cell: no free
             self.d = d_prev            # cell around it, so hold the last distance (no progress)
         self.steps += 1
         terminated = action == STOP
         truncated = not terminated and self.steps >= self.max_steps
         self.success = bool(terminated and self.d <= SUCCESS_M)
-        reward = -(self.d - d_prev) - SLACK                                  # appendix: dense shaping
+        reward = -(self.d - d_prev) - SLACK                 # the paper's appendix: dense shaping
         self.done = terminated or truncated
         info = self._info()
         if self.done:
-            reward += SPL_BONUS * info["spl"]                                 # appendix: r_T += 2.5 SPL
+            reward += SPL_BONUS * info["spl"]                                  # r_T += 2.5 SPL
         return self._obs(), float(reward), terminated, truncated, info
 
 
+BINS = ("<50", "50-200", ">200")  # the paper's oracle-horizon bins
+
+
 def horizon_bin(h):
-    return "<50" if h < 50 else ("50-200" if h <= 200 else ">200")
+    if h < 50:
+        return "<50"
+    return "50-200" if h <= 200 else ">200"
 
 
 # ============================================================================ demonstrator
@@ -706,21 +743,26 @@ class Demonstrator:
 
     It knows the floor plan (rooms, their types, the occupancy grid) but not where objects are. It
     visits rooms by the room-type prior for the target first and nearest next, scans on entering
-    (the paper's "panoramic scanning"), and only once its own camera shows the target does it plan a
-    path, to the surface points it saw, and STOP inside the success region, looking at it (it turns
-    towards what it saw first, as a person calling STOP would). Now and then it walks up to another
-    object it sees, then turns away: without such visits "close to an object" alone would predict
-    every STOP in the data, and a policy would learn to stop beside anything. Randomness: room
-    choice noise, scan lengths and directions, occasional random turns, which objects it checks,
-    the stopping distance."""
+    (the paper's "panoramic scanning"), and only once its own camera shows the target does it plan
+    a path, to the surface points it saw, and STOP inside the success region, looking at it (it
+    turns towards what it saw first, as a person calling STOP would). Now and then it walks up to
+    another object it sees, then turns away: without such visits "close to an object" alone would
+    predict every STOP in the data, and a policy would learn to stop beside anything. Randomness:
+    room choice noise, scan lengths and directions, occasional random turns, which objects it
+    checks, the stopping distance."""
 
     def __init__(self, env, rng):
         self.env, self.rng = env, rng
-        h = env.house
-        self.prior = [ROOM_TYPES[t][1].get(env.category, 0.0) for t in h.types]
-        self.visited, self.room, self.scan, self.seen_ids, self.target = set(), None, 0, set(), None
-        self.scan_dir, self.stop_within = LEFT, rng.uniform(0.35, 0.85)
-        self.path, self.last, self.points, self.face_turns = None, None, [], 0
+        self.prior = [ROOM_TYPES[t][1].get(env.category, 0.0) for t in env.house.types]
+        # the search: rooms visited, the room it heads for and the field there, the scan
+        self.visited, self.room, self.path = set(), None, None
+        self.scan, self.scan_dir = 0, LEFT
+        # the target: instances and surface points seen, the field to them, how close to stop
+        self.seen_ids, self.points, self.target = set(), [], None
+        self.stop_within = rng.uniform(0.35, 0.85)
+        self.face_turns = 0
+        self.last = None        # its position before a FORWARD (unchanged: it bumped into a solid)
+        # close looks at other objects: those checked, the field to one, its steps, how many
         self.checked, self.detour, self.detour_steps, self.checks = set(), None, 0, 0
 
     def act(self):
@@ -730,13 +772,16 @@ class Demonstrator:
             self.seen_ids |= {i for c, x, y, i in env.seen if c == env.category}
             self.points += new
             self.target = env.grid.field_to(self.points, reach=AGENT_R)
-        near = {i for c, x, y, i in env.seen if c != env.category and math.dist((x, y), env.body.pos) < CHECK_M}
+        near = {i for c, x, y, i in env.seen
+                if c != env.category and math.dist((x, y), env.body.pos) < CHECK_M}
         if self.target is None and self.detour is None and near - self.checked:
             i = int(rng.choice(sorted(near - self.checked)))
             self.checked |= near
-            if self.checks < CHECKS and rng.random() < CHECK_P:  # go and look at it: close, and no STOP
-                self.detour = env.grid.field_to([(x, y) for c, x, y, j in env.seen if j == i], reach=AGENT_R)
-                self.detour_steps, self.checks = 0, self.checks + 1
+            if self.checks < CHECKS and rng.random() < CHECK_P:  # go and look: close, no STOP
+                seen_i = [(x, y) for c, x, y, j in env.seen if j == i]
+                self.detour = env.grid.field_to(seen_i, reach=AGENT_R)
+                self.detour_steps = 0
+                self.checks += 1
         if self.last == env.body.pos or (self.target is None and rng.random() < 0.04):
             self.last = None  # bumped into something (or a little noise while searching): turn
             return int(rng.choice([LEFT, RIGHT]))
@@ -746,13 +791,19 @@ class Demonstrator:
             if a != STOP and self.detour_steps < 40:
                 self.last = env.body.pos if a == FORWARD else None
                 return a
-            self.detour, self.scan, self.scan_dir = None, int(rng.integers(3, 7)), int(rng.choice([LEFT, RIGHT]))
-        a = self._explore() if self.target is None else greedy_action(env.body, env.grid, self.target, self.stop_within)
+            self.detour = None
+            self.scan = int(rng.integers(3, 7))
+            self.scan_dir = int(rng.choice([LEFT, RIGHT]))
+        if self.target is None:
+            a = self._explore()
+        else:
+            a = greedy_action(env.body, env.grid, self.target, self.stop_within)
         if a == STOP and not env.sees_target and self.face_turns < 12:
-            self.face_turns += 1  # arrived but not looking at it: turn towards the nearest point seen
+            self.face_turns += 1  # arrived, not looking at it: turn towards the nearest point seen
             x, y = env.body.pos
             px, py = min(self.points, key=lambda p: math.dist(p, (x, y)))
-            a = LEFT if (math.degrees(math.atan2(py - y, px - x)) - env.body.heading * TURN_DEG) % 360 < 180 else RIGHT
+            bearing = math.degrees(math.atan2(py - y, px - x)) - env.body.heading * TURN_DEG
+            a = LEFT if bearing % 360 < 180 else RIGHT
         self.last = env.body.pos if a == FORWARD else None
         return a
 
@@ -764,27 +815,34 @@ class Demonstrator:
         if self.room is None:
             todo = [r for r in range(len(self.prior)) if r not in self.visited]
             if not todo:  # everything visited without a sighting (occlusion): search again
-                self.visited, todo = set(), list(range(len(self.prior)))
+                self.visited = set()
+                todo = list(range(len(self.prior)))
             centers = [env.house.room_center(r) for r in todo]
-            dist = env.grid.lookup(env.grid.field_to([env.body.pos]), centers)  # one field ranks all
-            score = [3 * self.prior[r] - d / ROOM_M + rng.normal(0, 0.3) for r, d in zip(todo, dist)]
+            far = env.grid.lookup(env.grid.field_to([env.body.pos]), centers)  # one field ranks all
+            score = [3 * self.prior[r] - d / ROOM_M + rng.normal(0, 0.3) for r, d in zip(todo, far)]
             self.room = todo[int(np.argmax(score))]
             self.path = env.grid.field_to([env.house.room_center(self.room)])
         if env.grid.lookup(self.path, env.body.pos)[0] < 0.75:  # arrived: look around
             self.visited.add(self.room)
-            self.room, self.scan, self.scan_dir = None, int(rng.integers(4, 12)), int(rng.choice([LEFT, RIGHT]))
+            self.room = None
+            self.scan = int(rng.integers(4, 12))
+            self.scan_dir = int(rng.choice([LEFT, RIGHT]))
             return self._explore()
         return greedy_action(env.body, env.grid, self.path, -1.0)
 
 
 def demonstrate(seed, max_steps=EVAL_STEPS):
-    """Run the demonstrator on one episode; returns the frames it acted on, its actions, whether each
-    frame shows the target (the grounding label of imitation), the positions it walked through
+    """Run the demonstrator on one episode; returns the frames it acted on, its actions, whether
+    each frame shows the target (the grounding label of imitation), the positions it walked through
     (for pictures), success and the episode's info."""
     env = NavEnv(max_steps)
     obs, info = env.reset(seed)
     demo = Demonstrator(env, np.random.default_rng(seed + 12345))
-    frames, actions, sees, path, done = [obs["rgb"]], [], [], [env.body.pos], False
+    frames = [obs["rgb"]]
+    actions = []
+    sees = []
+    path = [env.body.pos]
+    done = False
     while not done:
         sees.append(env.sees_target)
         a = demo.act()
@@ -794,23 +852,18 @@ def demonstrate(seed, max_steps=EVAL_STEPS):
         done = term or trunc
         if not done:
             frames.append(obs["rgb"])
-    return dict(frames=np.stack(frames), actions=np.array(actions, np.int64), sees=np.array(sees), path=path,
-                cat=CATEGORIES.index(env.category), seed=seed, success=info["success"], spl=info["spl"],
-                oracle=info["oracle_horizon"])
+    return dict(frames=np.stack(frames), actions=np.array(actions, np.int64), sees=np.array(sees),
+                path=path, cat=CATEGORIES.index(env.category), seed=seed,
+                success=info["success"], spl=info["spl"], oracle=info["oracle_horizon"])
 
 
 # ============================================================================ vision encoder
 # The paper's policy starts from a pretrained VLM whose vision tower is frozen while the language
-# model learns to act. Ours gets the same: a small strip encoder E, pretrained for about a minute
-# on labels the raycaster gives for free (what each strip's columns hit, and how far), then frozen.
-# Imitation and RL then spend their compute on acting, not on learning to see, and a frame's
-# features are computed once: for pruning (Eq. 6, as the paper writes it), the policy and PPO.
+# model learns to act. Ours gets the same: a small strip encoder E, pretrained on the camera's free
+# labels (appendix: pretrain_encoder), then frozen. Imitation and RL then spend their compute on
+# acting, not on learning to see, and a frame's features are computed once: for pruning (Eq. 6),
+# the policy and PPO.
 FEAT = 64                         # width of one visual feature x_t (per strip)
-LABELS = len(OBJECTS) + 1 + len(ROOM_TYPES) + 2   # per strip: what (objects, none; wall type), how far
-WHAT = slice(0, len(OBJECTS) + 1)                 # ... laid out: no object, then each category,
-WALL = slice(WHAT.stop, WHAT.stop + len(ROOM_TYPES))  # each room type's wall, the two log depths
-DEPTH = slice(WALL.stop, LABELS)
-PRETRAIN_SEEDS = 3_000_000     # training houses from here, 100 views each; one more in ten scores E
 
 
 class Encoder(nn.Module):
@@ -828,94 +881,14 @@ class Encoder(nn.Module):
 
     def forward(self, frames):
         N, P = frames.shape[0], self.strips
-        pix = frames.view(N, IMG_H // 4, 4, P, IMG_W // P // 4, 4, 3).permute(0, 3, 1, 4, 2, 5, 6)
-        pix = pix.flatten(4).float().div(255).sub(0.5)                      # (N, P, H/4, W/4P, 48)
-        return F.layer_norm(self.patch(F.gelu(self.pix(pix)).flatten(2)), (FEAT,))
-
-
-def strip_labels(cols, strips):
-    """Per strip, from render's columns (N, IMG_W, 4): the share of its columns whose ray hits each
-    object category or none, the share hitting each room type's wall, the mean log depth of the
-    wall, and of the object where one shows (0 where none). (N, P, LABELS) float32."""
-    N, obj, room = len(cols), cols[..., 0].astype(int), cols[..., 1].astype(int)
-    strips = lambda x, P=strips: x.reshape(N, P, IMG_W // P, *x.shape[2:])
-    what = strips(np.eye(len(OBJECTS) + 1)[obj + 1]).mean(2)            # column 0: no object
-    wall = strips(np.eye(len(ROOM_TYPES))[room]).mean(2)
-    shows = strips(obj >= 0)
-    obj_depth = strips(np.log(np.where(obj >= 0, cols[..., 2], 1.0))).sum(2) / np.maximum(shows.sum(2), 1)
-    wall_depth = strips(np.log(cols[..., 3])).mean(2)
-    return np.concatenate([what, wall, wall_depth[..., None], obj_depth[..., None]], -1).astype(np.float32)
-
-
-def random_views(seed, strips, n=100):
-    """n views of training house `seed` from random free poses (at the agent's headings): frames
-    (n, H, W, 3) and the labels of their `strips` strips. Perception pretraining's data."""
-    rng = np.random.default_rng(seed)
-    house = make_house(rng)
-    free, body = np.argwhere(Grid(house).free), Body(house)
-    frames, cols = [], []
-    for iy, ix in free[rng.integers(len(free), size=n)]:
-        x, y = (ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL
-        body.place(x, y, int(rng.integers(360 // TURN_DEG)))
-        img, _, c = render(body, house)
-        frames.append(img)
-        cols.append(c)
-    return np.stack(frames), strip_labels(np.stack(cols), strips)
-
-
-def encoder_loss(pred, y):
-    """Soft cross-entropy on what the strip shows (objects, walls), squared error on the depths."""
-    ce = lambda p, q: -(q * F.log_softmax(p, -1)).sum(-1).mean()
-    return ce(pred[..., WHAT], y[..., WHAT]) + ce(pred[..., WALL], y[..., WALL]) + F.mse_loss(pred[..., DEPTH], y[..., DEPTH])
-
-
-def pretrain_encoder(cfg, device):
-    """Perception pretraining, cached in the run folder under a key of what it depends on. Returns
-    the frozen encoder and its report: held-out accuracy of the strip's main object category (on
-    strips showing one), of its wall's room type, and the seconds spent."""
-    torch.manual_seed(cfg.seed)
-    key = source_key("world", "model", cfg.seed, cfg.views, cfg.pretrain_steps, cfg.strips)
-    path, encoder = os.path.join(cfg.out, f"encoder-{key}.pt"), Encoder(cfg.strips).to(device)
-    if os.path.exists(path):
-        try:
-            ck = torch.load(path, map_location=device, weights_only=True)
-            encoder.load_state_dict(ck["encoder"])
-            print(f"loaded the pretrained encoder from {path} (held-out object accuracy "
-                  f"{100 * ck['report']['object_acc']:.1f} %)")
-            return encoder.requires_grad_(False).eval(), ck["report"]
-        except Exception as e:  # a torn or foreign file: make it again
-            print(f"encoder cache {path} unreadable ({type(e).__name__}); pretraining again")
-    t0 = time.time()
-    houses = -(-cfg.views // 100)                      # to train on; then a tenth as many held out
-    seeds = [PRETRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(houses + max(1, houses // 10))]
-    views = shared(functools.partial(random_views, strips=cfg.strips), seeds, "views", "houses")
-    frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
-    labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
-    n = 100 * houses                                   # views before n train E, the rest score it
-    head = nn.Linear(FEAT, LABELS).to(device)          # a linear probe: features must be linearly readable
-    opt = torch.optim.AdamW([*encoder.parameters(), *head.parameters()], lr=3e-3, weight_decay=0.0)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.pretrain_steps)
-    gen, progress = torch.Generator().manual_seed(cfg.seed), Progress(cfg.pretrain_steps, "pretrain", "steps")
-    for step in range(1, cfg.pretrain_steps + 1):
-        idx = share(torch.randint(n, (256,), generator=gen))                  # this rank's part of 256
-        loss = encoder_loss(head(encoder(frames[idx].to(device))), labels[idx].to(device)) * len(idx) / 256
-        opt.zero_grad()
-        loss.backward()
-        sync(nn.ModuleList([encoder, head]), grads=True)
-        opt.step()
-        sched.step()
-        progress.update(step, loss=loss.item())
-    with torch.no_grad():
-        pred, y = head(encoder(frames[n:].to(device))).cpu(), labels[n:]
-    objects = slice(1, WHAT.stop)                      # the categories, without "no object"
-    has = y[..., objects].sum(-1) > 0.5                # strips mostly showing an object
-    report = dict(object_acc=float((pred[..., objects].argmax(-1) == y[..., objects].argmax(-1))[has].float().mean()),
-                  wall_acc=float((pred[..., WALL].argmax(-1) == y[..., WALL].argmax(-1)).float().mean()),
-                  seconds=round(time.time() - t0, 1))
-    save_atomic(path, lambda f: torch.save(dict(encoder=encoder.state_dict(), report=report), f))
-    print(f"encoder: held-out strips, main object {100 * report['object_acc']:.1f} % right, wall's room type "
-          f"{100 * report['wall_acc']:.1f} %; {report['seconds']:.0f} s; cached in {path}")
-    return encoder.requires_grad_(False).eval(), report
+        # pixel (row, col) = (4 i + a, (W / P) p + 4 j + b): split rows into (i, a) and columns
+        # into (p, j, b), then order (strip p, patch i, j, pixel a, b, rgb): one view, no copy
+        # until the permute, and each patch's 48 values become one row of the shared layer
+        pix = frames.view(N, IMG_H // 4, 4, P, IMG_W // P // 4, 4, 3)
+        pix = pix.permute(0, 3, 1, 4, 2, 5, 6)
+        pix = pix.flatten(4).float().div(255).sub(0.5)                    # (N, P, H/4, W/4P, 48)
+        x = self.patch(F.gelu(self.pix(pix)).flatten(2))
+        return F.layer_norm(x, (FEAT,))                                   # x_t = E(v_t), Eq. (5)
 
 
 # ============================================================================ model
@@ -925,38 +898,54 @@ START = len(ACTIONS)              # the "previous action" token of the first ste
 class Pruner:
     """Online token pruning (Eq. 6) for a batch of episodes: a visual token is kept iff the maximum
     cosine similarity of its frozen-encoder feature x_t to the cached features of the kept visual
-    tokens of earlier steps is below delta. The encoder is frozen, so a trajectory's mask is fixed
-    once recorded, in SFT and RL alike. Causal by construction; the first frame is always kept
-    whole; delta >= 1 keeps everything."""
+    tokens of earlier steps is below delta. Causal by construction; the first frame is always kept
+    whole; delta >= 1 keeps everything.
+
+    Where we depart from the paper: Eq. (6) compares x_t with the cached attention keys k_1..t-1;
+    we compare it with the kept frozen-encoder features. A key depends on the weights being
+    trained, a frozen feature does not, so a trajectory's mask is fixed once recorded and
+    imitation and PPO can replay it exactly, in SFT and RL alike."""
 
     def __init__(self, rows, delta, max_steps, strips, device="cpu"):
-        self.delta, self.P = delta, strips
+        self.delta = delta
+        self.P = strips
+        # room for every step's P tokens: a step writes all P at n.. and keeps the kept ones
         self.hist = torch.zeros(rows, (max_steps + 1) * strips, FEAT, device=device)
         self.n = torch.zeros(rows, dtype=torch.long, device=device)  # kept tokens held per row
 
     def __call__(self, x, live):
         """x: this step's frozen-encoder features (B, P, FEAT); live: rows still running."""
-        feats, rows = F.normalize(x, dim=-1), x.shape[0]
+        feats = F.normalize(x, dim=-1)
+        rows = x.shape[0]
         if self.delta >= 1.0:
             return live[:, None].expand(rows, self.P).clone()
         N = int(self.n.max())
         keep = torch.ones(rows, self.P, dtype=torch.bool, device=feats.device)
         if N:
+            # m_t = 1(max_j cos(x_t, x_j) < delta) over the kept x_j of earlier steps. Slots at
+            # or past a row's count hold stale features (an earlier episode of the row, or last
+            # step's dropped tokens): -2.0, below any cosine, takes them out of the max
             sim = feats @ self.hist[:, :N].transpose(1, 2)                       # (B, P, N)
-            sim.masked_fill_(torch.arange(N, device=feats.device) >= self.n[:, None, None], -2.0)
+            stale = torch.arange(N, device=feats.device) >= self.n[:, None, None]
+            sim.masked_fill_(stale, -2.0)
             keep = sim.amax(-1) < self.delta                                      # Eq. (6)
         keep &= live[:, None]
-        order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)        # kept first
+        # write all P features at n.. with the kept ones first (a stable sort keeps their strip
+        # order) and advance n by the kept count only: the dropped tail is overwritten next step
+        order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)
         idx = self.n[:, None] + torch.arange(self.P, device=feats.device)
-        self.hist[torch.arange(rows, device=feats.device)[:, None], idx] = feats.gather(1, order[..., None].expand_as(feats))
+        each = torch.arange(rows, device=feats.device)[:, None]
+        self.hist[each, idx] = feats.gather(1, order[..., None].expand_as(feats))
         self.n += keep.sum(1)
         return keep
 
 
 def prune_masks(trajectories, delta, rows=32):
-    """The masks a rollout would record for each trajectory's features (T_i, P, FEAT), computed `rows`
-    trajectories at a time (similar lengths together: little padding), as the rollout does."""
-    out, order = [None] * len(trajectories), sorted(range(len(trajectories)), key=lambda i: len(trajectories[i]))
+    """The masks a rollout would record for each trajectory's features (T_i, P, FEAT), computed
+    `rows` trajectories at a time (similar lengths together: little padding), as the rollout
+    does."""
+    out = [None] * len(trajectories)
+    order = sorted(range(len(trajectories)), key=lambda i: len(trajectories[i]))
     for idx in (order[s:s + rows] for s in range(0, len(order), rows)):
         T = torch.tensor([len(trajectories[i]) for i in idx])
         x = torch.zeros(len(idx), int(T.max()), *trajectories[idx[0]].shape[1:])
@@ -971,7 +960,9 @@ def prune_masks(trajectories, delta, rows=32):
 
 class KVCache:
     """Per-layer keys and values of a batch of conversations, pre-allocated, with one length per
-    row: a step appends only its own (kept) tokens and attends to everything before (Eq. 2)."""
+    row: a step appends only its own (kept) tokens and attends to everything before (Eq. 2). Keys
+    are stored after RoPE: each is rotated once by its own step's angle, and a score depends only
+    on the difference of the two angles, so later steps never rotate the history again."""
 
     def __init__(self, layers, rows, capacity, heads, head_dim, device):
         self.k = torch.zeros(layers, rows, capacity, heads, head_dim, device=device)
@@ -986,7 +977,8 @@ def rope(x, pos):
     x: (B, S, heads, head_dim), pos: (B, S) step indices."""
     hd = x.shape[-1]
     angle = pos[..., None, None].float() / 100 ** (torch.arange(0, hd, 2, device=x.device) / hd)
-    x1, x2, c, s = x[..., 0::2], x[..., 1::2], angle.cos(), angle.sin()
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    c, s = angle.cos(), angle.sin()
     return torch.stack([x1 * c - x2 * s, x1 * s + x2 * c], -1).flatten(-2)
 
 
@@ -996,20 +988,25 @@ class Block(nn.Module):
     def __init__(self, d, heads):
         super().__init__()
         self.heads = heads
-        self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
-        self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
+        self.ln1 = nn.LayerNorm(d)
+        self.ln2 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
 
     def forward(self, x, pos, mask, cache=None, layer=0, idx=None):
         B, S, d = x.shape                                          # mask: (B, S, L), None = causal
         q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.heads, d // self.heads).unbind(2)
-        q, k = rope(q, pos), rope(k, pos)                          # cached keys are stored rotated
+        q, k = rope(q, pos), rope(k, pos)                          # cached keys: stored rotated
         if cache is not None:
             rows = torch.arange(B, device=x.device)[:, None]
-            cache.k[layer][rows, idx], cache.v[layer][rows, idx] = k, v
-            k, v = cache.k[layer][:, :mask.shape[-1]], cache.v[layer][:, :mask.shape[-1]]
+            cache.k[layer][rows, idx] = k
+            cache.v[layer][rows, idx] = v
+            k = cache.k[layer][:, :mask.shape[-1]]
+            v = cache.v[layer][:, :mask.shape[-1]]
+        attn_mask = None if mask is None else mask[:, None]
         y = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
-                                           attn_mask=None if mask is None else mask[:, None], is_causal=mask is None)
+                                           attn_mask=attn_mask, is_causal=mask is None)
         x = x + self.proj(y.transpose(1, 2).reshape(B, S, d))
         return x + self.mlp(self.ln2(x))
 
@@ -1020,21 +1017,27 @@ class Policy(nn.Module):
     previous action. A visual token is the frozen encoder's feature x_t of one strip through a
     trainable projector, as a VLM projects its vision tower's output into the language model. The
     action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so it sees the current
-    frame; that token also carries the goal, as a multi-turn prompt restates it each turn.
-    Positions: every token has its step index (RoPE, in the attention) and its slot (which strip,
-    action or instruction), so removing pruned tokens never changes what the rest mean."""
+    frame. Where we depart from the paper: e_{t-1} also carries the goal, as a multi-turn prompt
+    restates it each turn (our small policy, trained from scratch, did not learn to read a goal
+    given once). Positions: every token has its step index (RoPE, in the attention) and its slot
+    (which strip, action or instruction), so removing pruned tokens never changes what the rest
+    mean."""
 
     def __init__(self, d_model=64, layers=2, heads=2, strips=4):
         super().__init__()
         self.dims = dict(d_model=d_model, layers=layers, heads=heads, strips=strips)
-        self.P, self.slot_act, self.slot_instr = strips, strips, strips + 1  # slots: strips, e, I
+        self.P = strips
+        self.slot_act = strips           # slots: the strips 0..P-1, then e, then I
+        self.slot_instr = strips + 1
         self.encoder = Encoder(strips).requires_grad_(False)             # E, pretrained and frozen
-        self.proj = nn.Sequential(nn.Linear(FEAT, d_model), nn.GELU(), nn.Linear(d_model, d_model))  # as a VLM's merger
-        self.act = nn.Embedding(len(ACTIONS) + 1, d_model)             # D: previous action (or START)
+        self.proj = nn.Sequential(nn.Linear(FEAT, d_model), nn.GELU(),
+                                  nn.Linear(d_model, d_model))           # as a VLM's merger
+        self.act = nn.Embedding(len(ACTIONS) + 1, d_model)             # D: previous action, START
         self.instr = nn.Embedding(len(CATEGORIES), d_model)
         self.slot = nn.Embedding(strips + 2, d_model)
         self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
-        self.ln, self.head = nn.LayerNorm(d_model), nn.Linear(d_model, len(ACTIONS) + 1)  # + "target in view"
+        self.ln = nn.LayerNorm(d_model)
+        self.head = nn.Linear(d_model, len(ACTIONS) + 1)               # + "target in view"
         # Slots start small (GPT's 0.02); the goal and previous action at unit scale: with a 0.02
         # goal embedding the policy never learned to read it (p(STOP) was the same for any goal).
         nn.init.normal_(self.slot.weight, std=0.02)
@@ -1048,18 +1051,25 @@ class Policy(nn.Module):
 
     @torch.no_grad()
     def encode(self, frames, chunk=4096):
-        """x_t = E(v_t) (Eq. 5) for frames (N, H, W, 3) uint8, numpy or torch: (N, P, FEAT) float32."""
+        """x_t = E(v_t) (Eq. 5) for frames (N, H, W, 3) uint8, numpy or torch: (N, P, FEAT)."""
         frames = torch.as_tensor(frames)
-        return torch.cat([self.encoder(frames[i:i + chunk].to(self.device)) for i in range(0, len(frames), chunk)])
+        parts = [self.encoder(frames[i:i + chunk].to(self.device))
+                 for i in range(0, len(frames), chunk)]
+        return torch.cat(parts)
 
     def tokens(self, feats, prev, t, keep, cat):
         """Tokens of N steps (N, P + 2, d), their validity and step index: [instruction (valid at
-        t = 0 only), P visual tokens (valid where kept; only those are projected), previous action]."""
+        t = 0 only), P visual tokens (valid where kept; only those are projected), previous
+        action]. Together with the cache of earlier steps, the state of Eq. (7):
+        s_t = {k_1..t-1, v_1..t-1, e_{t-1}, f_t}."""
         N, s = feats.shape[0], self.slot.weight
         vis = torch.zeros(N, self.P, s.shape[1], device=s.device)
-        vis[keep] = self.proj(feats[keep])                                   # f_t = m_t x_t, Eq. (6)
-        x = torch.cat([(self.instr(cat) + s[self.slot_instr])[:, None], vis + s[:self.P],
-                       (self.act(prev) + self.instr(cat) + s[self.slot_act])[:, None]], 1)  # e_{t-1} = D(a_{t-1})
+        # f_t = m_t x_t: only the kept visual tokens exist
+        vis[keep] = self.proj(feats[keep])                                   # Eq. (6)
+        instruction = self.instr(cat) + s[self.slot_instr]
+        # e_{t-1} = D(a_{t-1}), with the goal restated
+        e = self.act(prev) + self.instr(cat) + s[self.slot_act]             # Eq. (5)
+        x = torch.cat([instruction[:, None], vis + s[:self.P], e[:, None]], 1)
         valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
         return x, valid, t[:, None].expand(valid.shape)
 
@@ -1070,20 +1080,30 @@ class Policy(nn.Module):
 
     def new_cache(self, rows, max_steps):
         d, h = self.dims["d_model"], self.dims["heads"]
+        # a conversation holds at most 1 + max_steps (P + 1) tokens (the instruction, then per
+        # step P visual and one action token); every row writes the batch's widest step (up to
+        # P + 2 tokens, its own and then padding), so a full row needs P + 2 slots beyond
         cap = 1 + max_steps * (self.P + 1) + self.P + 2
         return KVCache(len(self.blocks), rows, cap, h, d // h, self.device)
 
     @torch.no_grad()
     def step(self, cache, feats, prev, t, keep, cat, live):
         """One rollout step for a batch: feed only each row's new (kept) tokens, compacted to the
-        left, attend to the cache, return the action logits (B, 4) read at e_{t-1}."""
+        left, attend to the cache, return the action logits (B, 4) read at e_{t-1}: Eq. (2)'s
+        pi(. | I, v_1..t-1, a_1..t-1, v_t), the history read from the cache."""
         x, valid, pos = self.tokens(feats, prev, t, keep, cat)
         valid &= live[:, None]
         k = valid.sum(1)
+        # each row's valid tokens first (stable: in order), cut to the widest row's count
         order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :int(k.max())]
-        x, pos = x.gather(1, order[..., None].expand(-1, -1, x.shape[-1])), pos.gather(1, order)
+        x = x.gather(1, order[..., None].expand(-1, -1, x.shape[-1]))
+        pos = pos.gather(1, order)
         idx = cache.n[:, None] + torch.arange(order.shape[1], device=x.device)  # where they go
-        mask = torch.arange(int(idx.max()) + 1, device=x.device) <= idx[:, :, None]  # causal, per row
+        # a token at slot idx attends to its row's slots 0..idx: the row's history (< n) and this
+        # step's tokens before it. Slots past that, stale from an earlier episode of the row or
+        # padding, are never read, and n advances by the valid count k only, so the next step
+        # overwrites this step's padding
+        mask = torch.arange(int(idx.max()) + 1, device=x.device) <= idx[:, :, None]
         logits = self.trunk(x, pos, mask, cache, idx)
         cache.n += k
         return logits[torch.arange(len(k)), (k - 1).clamp(min=0), :len(ACTIONS)]
@@ -1093,26 +1113,43 @@ class Policy(nn.Module):
         features "feats", computed once when the episode was recorded, each with its kept-token
         mask. Returns per-token action logits (B, L, 4), the positions (B, L) of action
         tokens (whose rows are the per-step action logits, in step order) and the grounding logit
-        (B, L): does the step's frame show the target? (imitation's auxiliary label)."""
-        dev, T = self.device, [len(e["actions"]) for e in episodes]
-        feats, acts, keep = (torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
-                             for k in ("feats", "actions", "keep"))
+        (B, L): does the step's frame show the target? (imitation's auxiliary label).
+
+        Training never uses the KV cache: the recorded masks fix which tokens exist, so one causal
+        pass over each episode's valid tokens computes what the rollout's cached steps computed
+        (test_cached_rollout_logprobs_equal_the_one_pass_forward proves it)."""
+        dev = self.device
+        T = [len(e["actions"]) for e in episodes]
+
+        def steps(k):
+            return torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
+        feats = steps("feats")
+        acts = steps("actions")
+        keep = steps("keep")
         t = torch.as_tensor(np.concatenate([np.arange(n) for n in T]), device=dev)
-        prev = acts.roll(1)                                                    # a_{t-1}; START at t = 0
+        prev = acts.roll(1)                                                    # a_{t-1}; START at 0
         prev[t == 0] = START
         cat = torch.as_tensor(np.repeat([e["cat"] for e in episodes], T), device=dev)
         x, valid, pos = self.tokens(feats, prev, t, keep, cat)
         is_act = torch.zeros_like(valid)
         is_act[:, -1] = True
-        seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens, in order
+        seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens
                 zip(*(z.split(T) for z in (x, pos, is_act, valid)))]
         L = max(len(x_) for x_, _, _ in seqs)
-        if padded if padded is not None else dev.type == "cuda":  # one padded pass keeps a GPU busy
-            x_, p_ = (torch.stack([F.pad(s[k], (0, 0) * (s[k].dim() - 1) + (0, L - len(s[k]))) for s in seqs]) for k in (0, 1))
+
+        def pad(z):  # to L rows, at the end
+            return F.pad(z, (0, 0) * (z.dim() - 1) + (0, L - len(z)))
+        if padded is None:  # one padded pass keeps a GPU busy
+            padded = dev.type == "cuda"
+        if padded:
+            x_ = torch.stack([pad(s[0]) for s in seqs])
+            p_ = torch.stack([pad(s[1]) for s in seqs])
             logits = self.trunk(x_, p_, None)  # padding at the end: causal attention never reads it
-        else:  # on a CPU one causal pass per episode: attention costs sum_i L_i^2, not B max_i L_i^2
-            logits = torch.stack([F.pad(self.trunk(x_[None], p_[None], None)[0], (0, 0, 0, L - len(x_))) for x_, p_, _ in seqs])
-        return logits[..., :len(ACTIONS)], torch.stack([F.pad(a_, (0, L - len(a_))) for _, _, a_ in seqs]), logits[..., -1]
+        else:  # on a CPU one causal pass per episode: attention costs sum L_i^2, not B max L_i^2
+            logits = torch.stack([pad(self.trunk(x_[None], p_[None], None)[0])
+                                  for x_, p_, _ in seqs])
+        is_act = torch.stack([pad(a_) for _, _, a_ in seqs])
+        return logits[..., :len(ACTIONS)], is_act, logits[..., -1]
 
 
 # ============================================================================ rollout
@@ -1128,9 +1165,12 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
     policy.eval()
     dev = policy.device
     B = min(rows, len(seeds))
-    envs, cur, out = [NavEnv(max_steps) for _ in range(B)], [None] * B, [None] * len(seeds)
+    envs = [NavEnv(max_steps) for _ in range(B)]
+    cur = [None] * B                 # each row's episode in progress (None: the row is idle)
+    out = [None] * len(seeds)
     todo = deque(enumerate(zip(seeds, keys)))
-    cache, pruner = policy.new_cache(B, max_steps), Pruner(B, delta, max_steps, policy.P, dev)
+    cache = policy.new_cache(B, max_steps)
+    pruner = Pruner(B, delta, max_steps, policy.P, dev)
     frames = np.zeros((B, IMG_H, IMG_W, 3), np.uint8)
     prev, t, cat = (torch.zeros(B, dtype=torch.long, device=dev) for _ in range(3))
     progress = Progress(len(seeds), label, "episodes", per_rank=True) if label else None
@@ -1140,10 +1180,12 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
         if todo:
             i, (s, key) = todo.popleft()
             obs, info = envs[r].reset(s)
+            # row r starts afresh: an empty cache and pruning history, step 0, its goal
             cache.n[r], pruner.n[r], t[r], prev[r], cat[r] = 0, 0, 0, START, obs["instruction"]
             frames[r] = obs["rgb"]
-            cur[r] = dict(index=i, seed=s, rng=np.random.default_rng(key), cat=obs["instruction"], oracle=info["oracle_horizon"],
-                          feats=[], keep=[], actions=[], logp=[], rewards=[], dist=[info["distance"]])
+            cur[r] = dict(index=i, seed=s, rng=np.random.default_rng(key), cat=obs["instruction"],
+                          oracle=info["oracle_horizon"], feats=[], keep=[], actions=[], logp=[],
+                          rewards=[], dist=[info["distance"]])
     for r in range(B):
         start(r)
     done = 0
@@ -1151,11 +1193,17 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
         live = torch.tensor([c is not None for c in cur], device=dev)
         x = policy.encode(frames)                                                    # Eq. (5)
         keep = pruner(x, live)                                                       # Eq. (6)
-        logp = F.log_softmax(policy.step(cache, x, prev, t, keep, cat, live).float(), -1).cpu()
+        logits = policy.step(cache, x, prev, t, keep, cat, live)                    # Eq. (2)
+        logp = F.log_softmax(logits.float(), -1).cpu()
         if record:  # to the host once per step, not once per row
-            x, keep = x.cpu().numpy(), keep.cpu().numpy()
-        p, u = logp.exp().numpy(), np.array([c["rng"].random() if c else 0.0 for c in cur])
-        a = (np.cumsum(p, 1) < u[:, None] * p.sum(1, keepdims=True)).sum(1)       # Eq. (8): a ~ pi
+            x = x.cpu().numpy()
+            keep = keep.cpu().numpy()
+        p = logp.exp().numpy()
+        u = np.array([c["rng"].random() if c else 0.0 for c in cur])
+        # a_t ~ pi_theta(. | s_t) by the inverse CDF: the first action whose cumulative
+        # probability exceeds u ~ U(0, 1) drawn from the episode's own generator (u scaled by
+        # the row's total, as float probabilities need not sum to exactly 1)
+        a = (np.cumsum(p, 1) < u[:, None] * p.sum(1, keepdims=True)).sum(1)  # Eq. (1), (8)
         for r, c in enumerate(cur):
             if c is None:
                 continue
@@ -1170,13 +1218,17 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
             if term or trunc:
                 c.update(success=info["success"], spl=info["spl"], steps=info["steps"])
                 del c["rng"]
-                out[c.pop("index")] = {k: np.array(v) if isinstance(v, list) else v for k, v in c.items()}
+                out[c.pop("index")] = {k: np.array(v) if isinstance(v, list) else v
+                                       for k, v in c.items()}
                 done += 1
                 start(r)
                 if progress:
-                    progress.update(done, SR=100 * np.mean([o["success"] for o in out if o is not None]))
+                    sr = 100 * np.mean([o["success"] for o in out if o is not None])
+                    progress.update(done, SR=sr)
             else:
-                frames[r], prev[r], t[r] = obs["rgb"], int(a[r]), t[r] + 1
+                frames[r] = obs["rgb"]
+                prev[r] = int(a[r])
+                t[r] = t[r] + 1
     return out
 
 
@@ -1184,32 +1236,21 @@ def summarize(episodes):
     """SR and SPL (percent), overall and per oracle-horizon bin, as the paper's multi-turn table."""
     def m(eps):
         n = len(eps)
-        return dict(sr=100 * float(np.mean([e["success"] for e in eps])) if n else 0.0,
-                    spl=100 * float(np.mean([e["spl"] for e in eps])) if n else 0.0, episodes=n)
+        sr = 100 * float(np.mean([e["success"] for e in eps])) if n else 0.0
+        spl = 100 * float(np.mean([e["spl"] for e in eps])) if n else 0.0
+        return dict(sr=sr, spl=spl, episodes=n)
     out = m(episodes)
-    out["bins"] = {b: m([e for e in episodes if horizon_bin(e["oracle"]) == b]) for b in ("<50", "50-200", ">200")}
+    out["bins"] = {b: m([e for e in episodes if horizon_bin(e["oracle"]) == b]) for b in BINS}
     return out
 
 
 def evaluate(policy, cfg, label):
     """The held-out table, each rank rolling out its share of the episodes (sampling keyed by the
     run seed and the episode seed: the same table for any number of ranks)."""
-    seeds = share(list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)))
-    return summarize(gather(rollout(policy, seeds, [(cfg.seed, s) for s in seeds], EVAL_STEPS, cfg.delta, rows=32,
-                                    label=f"eval {label}")))
-
-
-def table(rows):
-    """Print rows of (name, summary) in the shape of the paper's Table (multi-turn)."""
-    n = rows[0][1]
-    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + n['episodes'] - 1}), SR / SPL in %:")
-    head = f"{'':<22}{'Overall':>14}{'<50':>14}{'50-200':>14}{'>200':>14}"
-    lines = [head, f"{'':<22}" + "      SR   SPL" * 4]
-    for name, m in rows:
-        cells = [m] + [m["bins"][b] for b in ("<50", "50-200", ">200")]
-        lines.append(f"{name:<22}" + "".join(f"  {c['sr']:6.1f}{c['spl']:6.1f}" for c in cells))
-    lines.append(f"{'episodes':<22}" + "".join(f"{c['episodes']:>14}" for c in [n] + [n["bins"][b] for b in ("<50", "50-200", ">200")]))
-    print("\n".join(lines))
+    seeds = my_share(list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)))
+    keys = [(cfg.seed, s) for s in seeds]
+    episodes = rollout(policy, seeds, keys, EVAL_STEPS, cfg.delta, rows=32, label=f"eval {label}")
+    return summarize(gather_ranks(episodes))
 
 
 # ============================================================================ imitation
@@ -1217,34 +1258,14 @@ DEMO_ARRAYS = ("frames", "actions", "sees")  # per-step arrays of a demonstratio
 
 
 def make_demos(cfg):
-    """Demonstrations on training houses, generated once (two processes) and cached in the run
-    folder under a key of everything they depend on."""
+    """Demonstrations on training houses, generated once (each rank its share) and cached in the
+    run folder under a key of everything they depend on (demos_key)."""
     seeds = [TRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(cfg.demos)]
-    path = os.path.join(cfg.out, f"demos-{source_key('world', 'vision encoder', seeds[0], len(seeds))}.npz")
 
-    def load():
-        z = np.load(path)
-        ends = np.cumsum(z["lengths"])
-        return [dict(zip(DEMO_ARRAYS, arrays), cat=int(c)) for *arrays, c in
-                zip(*(np.split(z[k], ends[:-1]) for k in DEMO_ARRAYS), z["cats"])]
-    try:
-        demos = load()
-        print(f"loaded {len(demos)} demonstrations from {path}")
-        return demos
-    except FileNotFoundError:
-        pass
-    except Exception as e:  # a torn or foreign file: make it again
-        print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
-    demos = shared(demonstrate, seeds, "demos", "demos", everywhere=False, success=lambda ds: 100 * np.mean([d["success"] for d in ds]))
-    if rank() == 0:  # which writes the cache the other ranks then read
-        lengths = np.array([len(d["actions"]) for d in demos])
-        save_atomic(path, lambda f: np.savez(f, lengths=lengths, cats=np.array([d["cat"] for d in demos]),
-                                             **{k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}))
-        print(f"demonstrator: {100 * np.mean([d['success'] for d in demos]):.1f} % success, "
-              f"{lengths.mean():.0f} steps on average; cached in {path}")
-    if world() > 1:
-        dist.barrier()
-    return [dict({k: d[k] for k in DEMO_ARRAYS}, cat=d["cat"]) for d in demos] if rank() == 0 else load()
+    def make():  # rank 0 receives them all (it writes the cache), the others None
+        rate = {"success": lambda ds: 100 * np.mean([d["success"] for d in ds])}
+        return shared(demonstrate, seeds, "demos", "demos", everywhere=False, **rate)
+    return cached_demos(os.path.join(cfg.out, f"demos-{demos_key(cfg)}.npz"), make)
 
 
 class LengthSampler:
@@ -1260,12 +1281,14 @@ class LengthSampler:
     def __call__(self, k):
         if self.mode == "random":
             return self.rng.integers(self.n, size=k)
-        return np.array([b[self.rng.integers(len(b))] for b in (self.bins[i] for i in self.rng.integers(len(self.bins), size=k))])
+        picked = (self.bins[i] for i in self.rng.integers(len(self.bins), size=k))
+        return np.array([b[self.rng.integers(len(b))] for b in picked])
 
 
-# Not in the paper: imitation also predicts, at each action token, whether the frame shows the
-# target. The paper's VLM knows what a toilet looks like before it sees a house; our policy starts
-# from nothing, and without this label it learned "stop close to anything" instead of reading its goal.
+# Where we depart from the paper: imitation also predicts, at each action token, whether the frame
+# shows the target (the grounding label). The paper's VLM knows what a toilet looks like before it
+# sees a house; our policy starts from nothing, and without this label it learned "stop close to
+# anything" instead of reading its goal.
 GROUND_W = 3.0
 
 
@@ -1283,7 +1306,9 @@ def attach_features(policy, demos, delta):
 
 def il_loss(logits, targets, is_act):
     """Eq. (10): negative log-likelihood of the demonstrated actions, only at action tokens."""
-    return F.cross_entropy(logits[is_act], targets[is_act])
+    # L_IL = -sum_i sum_t log pi_theta(a_t^i | I^i, history): the mean over the batch's action
+    # tokens (the sum's scale would change the learning rate with the batch's length)
+    return F.cross_entropy(logits[is_act], targets[is_act])                     # Eq. (10)
 
 
 def il_step(policy, opt, mine, batch_steps):
@@ -1295,39 +1320,28 @@ def il_step(policy, opt, mine, batch_steps):
     device = policy.device
     logits, is_act, seen = policy(mine)
     targets = torch.zeros(is_act.shape, dtype=torch.long, device=device)
-    targets[is_act] = torch.as_tensor(np.concatenate([d["actions"] for d in mine]), device=device)
-    sees = torch.as_tensor(np.concatenate([d["sees"] for d in mine]), dtype=torch.float32, device=device)
-    loss = il_loss(logits, targets, is_act) + GROUND_W * F.binary_cross_entropy_with_logits(seen[is_act], sees)
+    actions = np.concatenate([d["actions"] for d in mine])
+    targets[is_act] = torch.as_tensor(actions, device=device)
+    sees = np.concatenate([d["sees"] for d in mine])
+    sees = torch.as_tensor(sees, dtype=torch.float32, device=device)
+    grounding = F.binary_cross_entropy_with_logits(seen[is_act], sees)
+    loss = il_loss(logits, targets, is_act) + GROUND_W * grounding
     loss = loss * sum(len(d["actions"]) for d in mine) / batch_steps  # its share of the mean
     opt.zero_grad()
     loss.backward()
-    sync(policy, grads=True)
+    sync_grads(policy)
     torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
     opt.step()
     return loss.item(), is_act.shape[0] * is_act.shape[1]
 
 
-@torch.no_grad()
-def instruction_check(policy, cfg, n=30):
-    """Does the policy read its instruction? On n demonstrations in houses used neither for training
-    nor for evaluation: the mean p(STOP) at the demonstrator's STOP steps with the right goal, and
-    with each of the five wrong ones. A grounded policy seldom stops beside an object it was not
-    asked for; one that learned "stop close to something" scores both alike."""
-    demos = attach_features(policy, [demonstrate(CHECK_SEEDS + i) for i in range(n)], cfg.delta)
-    stop = torch.as_tensor(np.concatenate([d["actions"] for d in demos]) == STOP, device=policy.device)
-    p = []
-    for shift in range(len(CATEGORIES)):
-        logits, is_act, _ = policy([dict(d, cat=(d["cat"] + shift) % len(CATEGORIES)) for d in demos])
-        p.append(float(F.softmax(logits[is_act], -1)[stop, STOP].mean()))
-    return dict(right=p[0], wrong=float(np.mean(p[1:])))
-
-
 # ============================================================================ HAPO
 def discounted_returns(r, gamma):
-    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 3)."""
-    G, acc = np.zeros(len(r)), 0.0
+    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 3), by the recursion G_t = r_t + gamma G_{t+1}."""
+    G = np.zeros(len(r))
+    acc = 0.0
     for t in range(len(r) - 1, -1, -1):
-        acc = r[t] + gamma * acc
+        acc = r[t] + gamma * acc                                                  # Eq. (3)
         G[t] = acc
     return G
 
@@ -1337,14 +1351,12 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     """Horizon-adaptive advantages (Eq. 3, 4, 9, 11) for the last n_new trajectories of a buffer.
 
     The baseline V(s_t^i) is a kernel regression of returns over the buffer (Eq. 4): the feature f
-    of a step is a discrete bin (for the Gaussian kernels, Eq. 9, its time step t, `timestep`, or the
-    steps still to walk, round(d_t / STEP_M) from the geodesic distances `dists`, `distance`; its
-    episode for the `trajectory` kernel, GRPO's group; one bin for `constant`, sigma = inf), so the
-    sums over (j, t') collapse into per-bin totals S and counts N, and leave-one-out (j != i)
-    subtracts trajectory i's own samples: cost (steps) x (bins), no loop over pairs. Regression
-    samples are every step (G_t', f(s_t')) or, with outcome=True, one per trajectory (G_0, f(s_0)).
-    Where no other sample carries weight (a lone trajectory, an unmatched group) V = 0: the plain
-    return, as verl's RLOO does for a group of one.
+    of a step is a discrete bin (for the Gaussian kernels, Eq. 9, its time step t, `timestep`, or
+    the steps still to walk, round(d_t / STEP_M) from the geodesic distances `dists`, `distance`;
+    its episode for the `trajectory` kernel, GRPO's group; one bin for `constant`, sigma = inf).
+    Regression samples are every step (G_t', f(s_t')) or, with outcome=True, one per trajectory
+    (G_0, f(s_0)). Where no other sample carries weight (a lone trajectory, an unmatched group)
+    V = 0: the plain return, as verl's RLOO does for a group of one.
 
     Normalisation of A = G - V over the n_new trajectories: "batch" whitens over every step (Eq.
     11, REINFORCE++, verl's unbiased variance, eps 1e-8); "group" standardises per episode group
@@ -1354,27 +1366,39 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     Special cases, proved in the tests: constant + batch = REINFORCE++; trajectory + outcome + no
     leave-one-out + group = GRPO; trajectory + outcome + leave-one-out + none = RLOO.
     Returns (advantages, returns G, baselines V) for the new trajectories, one array each."""
-    G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (3)
+    G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]         # Eq. (3)
     lens = np.array([len(g) for g in G])
     if kernel == "distance" and dists is None:
         raise ValueError("the distance kernel needs each trajectory's geodesic distances (dists)")
     if kernel in GAUSSIAN:
-        feat = ([np.arange(n) for n in lens] if kernel == "timestep" else
-                [np.round(np.asarray(d, float)[:n] / STEP_M).astype(int) for d, n in zip(dists, lens)])
+        if kernel == "timestep":
+            feat = [np.arange(n) for n in lens]
+        else:
+            feat = [np.round(np.asarray(d, float)[:n] / STEP_M).astype(int)
+                    for d, n in zip(dists, lens)]
         b = np.arange(max(f.max() for f in feat) + 1)
-        K = np.exp(-(b[:, None] - b[None]) ** 2 / (2 * sigma ** 2))                  # Eq. (9)
+        # K(f, f') = exp(-|f - f'|^2 / (2 sigma^2)), tabulated once over the integer bins
+        K = np.exp(-(b[:, None] - b[None]) ** 2 / (2 * sigma ** 2))                 # Eq. (9)
     elif kernel == "trajectory":
         _, gid = np.unique(np.asarray(groups), return_inverse=True)
-        K, feat = np.eye(gid.max() + 1), [np.full(n, g) for n, g in zip(lens, gid)]
+        K = np.eye(gid.max() + 1)
+        feat = [np.full(n, g) for n, g in zip(lens, gid)]
     elif kernel == "constant":
-        K, feat = np.ones((1, 1)), [np.zeros(n, int) for n in lens]
+        K = np.ones((1, 1))
+        feat = [np.zeros(n, int) for n in lens]
     else:
         raise ValueError(f"unknown kernel {kernel!r}")
-    xs = [f[:1] for f in feat] if outcome else feat                                  # sample features
-    ys = [g[:1] for g in G] if outcome else G                                        # sample targets
+    xs = [f[:1] for f in feat] if outcome else feat                            # sample features
+    ys = [g[:1] for g in G] if outcome else G                                  # sample targets
+    # V(s_t^i) = sum_{j != i} sum_t' K(f(s_t^i), f(s_t'^j)) G_t'^j / sum_{j != i} sum_t' K(...).
+    # K depends on the samples only through their bin, so the double sum over (j, t') collapses
+    # into per-bin totals S[b] = sum of G in bin b and counts N[b]: numerator K[f] @ S and
+    # denominator K[f] @ N, and leave-one-out (j != i) subtracts trajectory i's own samples. Cost
+    # (steps) x (bins), no loop over pairs
     S = np.bincount(np.concatenate(xs), np.concatenate(ys), minlength=len(K))
     N = np.bincount(np.concatenate(xs), minlength=len(K)).astype(float)
-    A, V = [], []
+    A = []
+    V = []
     for i in range(len(G) - n_new, len(G)):
         Kq = K[feat[i]]                                                               # (T_i, bins)
         num, den = Kq @ S, Kq @ N
@@ -1382,18 +1406,21 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
             num, den = num - Kq[:, xs[i]] @ ys[i], den - Kq[:, xs[i]].sum(1)
         v = np.where(den > 1e-12, num / np.maximum(den, 1e-300), 0.0)                # Eq. (4)
         V.append(v)
+        # A_t^i = G_t^i - V(s_t^i)
         A.append(G[i] - v)                                                            # Eq. (3)
-    if norm == "batch":                                                               # Eq. (11)
+    if norm == "batch":
+        # A_norm = (A - mean(A | B)) / std(A | B), over every step of the new trajectories
         flat = np.concatenate(A)
         var = flat.var(ddof=1) if len(flat) > 1 else 0.0
-        A = [(a - flat.mean()) / np.sqrt(var + 1e-8) for a in A]
+        A = [(a - flat.mean()) / np.sqrt(var + 1e-8) for a in A]                      # Eq. (11)
     elif norm == "group":
         g_new = np.asarray(groups)[len(G) - n_new:]
         for g in np.unique(g_new):
             mine = np.flatnonzero(g_new == g)
             if len(mine) < 2:
                 continue
-            w = np.concatenate([np.full(len(A[i]), 1 / len(A[i])) for i in mine])  # each trajectory once
+            # each trajectory once: its steps weigh 1 / |tau_i|
+            w = np.concatenate([np.full(len(A[i]), 1 / len(A[i])) for i in mine])
             a = np.concatenate([A[i] for i in mine])
             mean = (w * a).sum() / len(mine)
             std = np.sqrt((w * (a - mean) ** 2).sum() / (len(mine) - 1))
@@ -1404,119 +1431,619 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     return A, G[len(G) - n_new:], V
 
 
-def value_error(G, V):
-    """The paper's VE (Tab. Horizon): |G - V| at every step, overall and split at t = 200."""
-    err, t = np.abs(np.concatenate(G) - np.concatenate(V)), np.concatenate([np.arange(len(g)) for g in G])
-    return {"all": err, "t<200": err[t < 200], "t>=200": err[t >= 200]}
-
-
-def correlation(G, feature):
-    """Pearson correlation of the returns G with a step feature, over all steps of trajectories (the
-    paper's case for the timestep feature: elapsed steps 0.24, distance to the goal 0.09)."""
-    g, f = np.concatenate(G), np.concatenate(feature).astype(float)
-    return float(np.corrcoef(g, f)[0, 1]) if g.std() > 0 and f.std() > 0 else 0.0
+def estimator(cfg):
+    """hapo_advantages' settings for a run. HAPO: the leave-one-out kernel regression of Eq. (4)
+    over every step, whitened over the batch (Eq. 11). The REINFORCE++ row (--kernel constant
+    --reward sparse) is REINFORCE++ exactly: one baseline, the batch's mean return with the
+    trajectory itself included (no leave-one-out), then the same whitening
+    (test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus proves the special case)."""
+    reinforce_pp = cfg.kernel == "constant" and cfg.reward == "sparse"
+    return dict(kernel=cfg.kernel, sigma=cfg.sigma, gamma=cfg.gamma, loo=not reinforce_pp,
+                outcome=False, norm="batch")
 
 
 # ============================================================================ PPO
-CLIP_LOW, CLIP_HIGH, DUAL_CLIP, KL_BETA = 0.2, 0.28, 3.0, 1e-3       # appendix "RL implementation"
+CLIP_LOW, CLIP_HIGH = 0.2, 0.28   # the asymmetric clip [1 - eps_l, 1 + eps_h] (appendix "RL")
+DUAL_CLIP = 3.0                   # for A < 0 the loss is capped at DUAL_CLIP |A|
+KL_BETA = 1e-3                    # beta of the KL term
 COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
-ROLLOUT_BATCH, BUFFER, PPO_BATCH = 16, 256, 4   # new trajectories per update; baseline pool; minibatch
+ROLLOUT_BATCH = 16                # new trajectories per update
+BUFFER = 256                      # the baseline's pool of trajectories (Eq. 4's buffer B)
+PPO_BATCH = 4                     # trajectories per minibatch
 
 
-def ppo_loss(logits, actions, logp_old, adv, ref_logp, weight, gen=None, cov_ratio=COV_RATIO):
-    """The HAPO objective (Eq. 11) as a loss, over the valid steps of a batch of trajectories.
+def ppo_terms(logits, actions, logp_old, adv, ref_logp):
+    """The per-step terms of the HAPO objective (Eq. 11) over the valid steps of a batch, as a
+    loss: the clipped policy-gradient term pg, the KL term, and (detached, one row a step) what
+    ClipCov and the logs read: A, log pi_theta(a), clipped (1) or not, KL, entropy.
 
     rho = pi_theta / pi_old (the policy that collected the rollout; the reference only enters the
-    KL); asymmetric clip [1 - 0.2, 1 + 0.28]; dual clip: for A < 0 the loss is capped at -3 A; full
-    KL(pi_theta || pi_ref) over the four actions, beta = 0.001; ClipCov: among steps whose ratio is
-    not clipped and whose covariance (A - mean A)(logp - mean logp) lies in (lb, ub), a random
-    ratio of them gets no gradient (at least one). weight holds 1 / (B |tau_i|) per step, so the
-    sum is Eq. 11's mean over each trajectory, then over trajectories. With several ranks each
-    holds a share of the minibatch's steps: ClipCov's means and choice, and the statistics, are
-    taken over all of them (all_cat), alike on every rank, so the loss is one process's share."""
+    KL); asymmetric clip [1 - 0.2, 1 + 0.28]; dual clip; full KL(pi_theta || pi_ref) over the four
+    actions. Pure: the caller gathers what ClipCov needs across ranks."""
     logp_all = F.log_softmax(logits, -1)
     logp = logp_all.gather(1, actions[:, None])[:, 0]
+    # rho_t = pi_theta(a_t | s_t) / pi_old(a_t | s_t), from log-probs (clamped: never inf)
     ratio = torch.exp(torch.clamp(logp - logp_old, -20, 20))
-    l1, l2 = -adv * ratio, -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)  # Eq. (11)
-    clipped = l2 > l1
+    # -min(rho A, clip(rho, 1 - eps_l, 1 + eps_h) A), the objective's term as a loss to minimise
+    l1 = -adv * ratio
+    l2 = -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)                   # Eq. (11)
     pg = torch.maximum(l1, l2)
-    pg = torch.where(adv < 0, torch.minimum(pg, -DUAL_CLIP * adv), pg)               # dual clip
-    kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                            # full KL
+    # not in Eq. (11), from the paper's appendix: the dual clip caps a negative advantage's loss
+    # at -3 A, so one action the old policy found unlikely cannot dominate the batch
+    pg = torch.where(adv < 0, torch.minimum(pg, -DUAL_CLIP * adv), pg)
+    # beta D_KL(pi_theta || pi_ref), exact over the four actions (no sampled estimate needed)
+    kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                         # Eq. (11)
     p = logp_all.detach()
-    steps, at = all_cat(torch.stack([adv, logp.detach(), clipped.float(), kl.detach(), -(p.exp() * p).sum(-1)], 1))
+    entropy = -(p.exp() * p).sum(-1)
+    steps = torch.stack([adv, logp.detach(), (l2 > l1).float(), kl.detach(), entropy], 1)
+    return pg, kl, steps
+
+
+def clipcov(steps, gen=None, ratio=COV_RATIO):
+    """ClipCov (Cui et al. 2025) on ppo_terms' rows of a whole minibatch: among steps whose ratio
+    is not clipped and whose covariance (A - mean A)(log pi - mean log pi) lies in (lb, ub), a
+    random `ratio` of them (at least one) gets no policy gradient (it keeps the policy's entropy
+    from collapsing). Returns those steps (bool, one per row)."""
     A, lp, was_clipped = steps[:, 0], steps[:, 1], steps[:, 2] > 0
     chosen = torch.zeros_like(was_clipped)
-    if cov_ratio > 0:
+    if ratio > 0:
         cov = (A - A.mean()) * (lp - lp.mean())
         cand = torch.nonzero(~was_clipped & (cov > COV_LB) & (cov < COV_UB))[:, 0]
-        chosen[cand[torch.randperm(len(cand), generator=gen)[:max(1, int(cov_ratio * len(A)))]]] = True
-    pg = pg * (~chosen[at:at + len(adv)])                                             # ClipCov
-    loss = (weight * (pg + KL_BETA * kl)).sum()                                   # Eq. (11)
-    stats = dict(kl=steps[:, 3].mean().item(), clip_frac=was_clipped.float().mean().item(),
-                 cov_frac=chosen.float().mean().item(), entropy=steps[:, 4].mean().item())
-    return loss, stats
+        pick = torch.randperm(len(cand), generator=gen)[:max(1, int(ratio * len(A)))]
+        chosen[cand[pick]] = True
+    return chosen
+
+
+def ppo_loss(pg, kl, weight, frozen):
+    """The HAPO objective (Eq. 11) as a loss, from ppo_terms' pg and kl; frozen: the steps ClipCov
+    chose, which keep only their KL term."""
+    # J = E[1/B sum_i 1/|tau_i| sum_t (min(rho A, clip(rho) A) - beta KL)], negated: `weight`
+    # holds each step's 1 / (B |tau_i|), so the sum is the mean over each trajectory's steps, then
+    # over trajectories (a long trajectory counts once, not once per step)
+    return (weight * (pg * ~frozen + KL_BETA * kl)).sum()                         # Eq. (11)
+
+
+def ppo_stats(steps, frozen):
+    """The minibatch's mean KL and entropy, and the shares of clipped and of ClipCov's steps."""
+    return dict(kl=steps[:, 3].mean().item(), clip_frac=(steps[:, 2] > 0).float().mean().item(),
+                cov_frac=frozen.float().mean().item(), entropy=steps[:, 4].mean().item())
 
 
 def ppo_update(policy, ref, opt, trajs, A, order, gen):
-    """One pass over recorded trajectories with their advantages A, in minibatches of PPO_BATCH taken
-    in `order`. Each rank takes its share of a minibatch; its loss is its part of Eq. (11)'s sum
-    (weights 1 / (B |tau_i|) over the whole minibatch), so the summed gradients are one process's."""
-    dev, stats = policy.device, []
-    steps = lambda xs, dtype=torch.float32: torch.as_tensor(np.concatenate(xs), dtype=dtype, device=dev)
+    """One pass over recorded trajectories with their advantages A, in minibatches of PPO_BATCH
+    taken in `order`. Each rank takes its share of a minibatch; its loss is its part of Eq. (11)'s
+    sum (weights 1 / (B |tau_i|) over the whole minibatch), and ClipCov chooses among every
+    rank's steps, so the summed gradients are one process's."""
+    dev = policy.device
+    stats = []
+
+    def steps(xs, dtype=torch.float32):  # per-trajectory arrays as one tensor of all their steps
+        return torch.as_tensor(np.concatenate(xs), dtype=dtype, device=dev)
     policy.train()
     for mb in np.array_split(order, len(order) // PPO_BATCH):
-        mine = share(list(mb))
+        mine = my_share(list(mb))
         batch = [trajs[i] for i in mine]
         logits, is_act, _ = policy(batch)
         with torch.no_grad():
             ref_logp = F.log_softmax(ref(batch)[0][is_act], -1)
-        loss, s = ppo_loss(logits[is_act], steps([b["actions"] for b in batch], torch.long), steps([b["logp"] for b in batch]),
-                           steps([A[i] for i in mine]), ref_logp,
-                           steps([np.full(len(b["actions"]), 1 / (len(mb) * len(b["actions"]))) for b in batch]), gen)
+        actions = steps([b["actions"] for b in batch], torch.long)
+        logp_old = steps([b["logp"] for b in batch])
+        adv = steps([A[i] for i in mine])
+        # Eq. (11)'s 1 / (B |tau_i|) for every step of trajectory i, B the whole minibatch's size
+        weight = steps([np.full(len(b["actions"]), 1 / (len(mb) * len(b["actions"])))
+                        for b in batch])
+        pg, kl, terms = ppo_terms(logits[is_act], actions, logp_old, adv, ref_logp)
+        every, at = all_cat(terms)        # every rank's steps, in rank order; ours start at `at`
+        frozen = clipcov(every, gen)
+        loss = ppo_loss(pg, kl, weight, frozen[at:at + len(adv)])
         opt.zero_grad()
         loss.backward()
-        sync(policy, grads=True)
+        sync_grads(policy)
         norm = torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
         opt.step()
-        stats.append(dict(loss=total(loss.item()), grad_norm=float(norm), **s))
+        stats.append(dict(loss=sum_ranks(loss.item()), grad_norm=float(norm),
+                          **ppo_stats(every, frozen)))
     return stats
 
 
-# ============================================================================ loops
-class Progress:
-    """A line every few seconds: done/total, metrics, throughput and ETA."""
+# ============================================================================ training
+def stage_sft(cfg, device):
+    """Section IV-C's first stage: the frozen encoder (pretrained, or from its cache), then
+    length-balanced imitation of the demonstrations (Eq. 10), evaluated before and after on
+    held-out houses."""
+    t0 = time.time()
+    demos = make_demos(cfg)
+    encoder, pretrained = pretrain_encoder(cfg, device)
+    torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same policy
+    policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
+    policy.encoder.load_state_dict(encoder.state_dict())
+    broadcast_weights(policy)                          # every rank starts from rank 0's weights
+    demos = attach_features(policy, demos, cfg.delta)
+    describe(policy, demos, cfg.delta)
+    ck_path = os.path.join(cfg.out, "sft.pt")
+    metrics = os.path.join(cfg.out, "sft.jsonl")
+    log_metrics(metrics, None, "w")  # a fresh file
+    untrained = evaluate(policy, cfg, "untrained")
+    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.sft_steps)  # to 0
+    lengths = [len(d["actions"]) for d in demos]
+    sampler = LengthSampler(lengths, cfg.sampling, np.random.default_rng(cfg.seed))
+    progress = Progress(cfg.sft_steps, "sft", "steps")
+    losses = []
+    step = 0
+    try:
+        for step in range(1, cfg.sft_steps + 1):
+            batch = [demos[i] for i in sampler(cfg.batch)]
+            mine = my_share(batch, [len(d["actions"]) for d in batch])  # this rank's trajectories
+            loss, slots = il_step(policy, opt, mine, sum(len(d["actions"]) for d in batch))
+            sched.step()
+            losses.append(sum_ranks(loss))
+            log_metrics(metrics, dict(step=step, loss=losses[-1], tokens=int(sum_ranks(slots)),
+                                      lr=sched.get_last_lr()[0]))
+            progress.update(step, loss=np.mean(losses[-20:]))
+    except KeyboardInterrupt:
+        save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
+        sys.exit(f"\ninterrupted at step {step}: checkpoint saved to {ck_path}")
+    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
+    trained = evaluate(policy, cfg, "sft")
+    check = instruction_check(policy, cfg, min(30, cfg.demos))
+    return report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics)
 
-    def __init__(self, total, label, unit, every=3.0, per_rank=False):
-        label += f", rank 0 of {world()}" if per_rank and world() > 1 else ""  # counting rank 0's share
-        self.total, self.label, self.unit, self.every = total, label, unit, every
-        self.t0 = self.last = time.time()
 
-    def update(self, done, **metrics):
-        now = time.time()
-        if now - self.last < self.every and done < self.total:
-            return
-        self.last, rate = now, done / max(now - self.t0, 1e-9)
-        eta = (self.total - done) / max(rate, 1e-9)
-        shown = "".join(f" {k} {v:.3g}" for k, v in metrics.items())
-        print(f"[{self.label}] {done}/{self.total}{shown} | {rate:.3g} {self.unit}/s | ETA {eta:.0f}s", flush=True)
+def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
+    """One HAPO update: roll out ROLLOUT_BATCH new trajectories (group_size rollouts of each
+    training episode), add them to the buffer, their advantages against the whole buffer (Eq. 3,
+    4, 9), a PPO pass over them (Eq. 11). Returns the new trajectories, the PPO statistics and the
+    rollout's seconds."""
+    t0 = time.time()
+    ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // cfg.group_size)
+    seeds = [int(s) for s in np.repeat(ep, cfg.group_size)][:ROLLOUT_BATCH]
+    seeds += [int(s) for s in ep[:ROLLOUT_BATCH - len(seeds)]]
+    mine = my_share(list(range(ROLLOUT_BATCH)))      # this rank's rollouts; then every rank has all
+    keys = [(cfg.seed, u, i) for i in mine]
+    trajs = rollout(policy, [seeds[i] for i in mine], keys, RL_STEPS, cfg.delta,
+                    rows=ROLLOUT_BATCH, record=True)
+    trajs = gather_ranks(trajs)
+    seconds = time.time() - t0
+    for tr in trajs:
+        if cfg.reward == "sparse":  # the REINFORCE++ row's reward: 1/0 success, at the end
+            tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
+        buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
+    rewards, groups, dists = zip(*buffer)
+    A = hapo_advantages(rewards, groups, len(trajs), dists=dists, **estimator(cfg))[0]
+    stats = []
+    for _ in range(cfg.ppo_epochs):
+        stats += ppo_update(policy, ref, opt, trajs, A, rng.permutation(len(trajs)), gen)
+    return trajs, stats, seconds
+
+
+def stage_rl(cfg, device):
+    """Section IV-C's second stage: HAPO fine-tuning of the SFT checkpoint against its frozen copy
+    (the KL reference), evaluated before and after on held-out houses."""
+    torch.manual_seed(cfg.seed)
+    make_sft = f"python longnav.py --stage sft --out {cfg.out}"
+    policy, _ = load_checkpoint(os.path.join(cfg.out, "sft.pt"), device, make_sft)
+    ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT policy
+    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
+    name = run_name(cfg)
+    ck_path = os.path.join(cfg.out, name + ".pt")
+    metrics = os.path.join(cfg.out, name + ".jsonl")
+    log_metrics(metrics, None, "w")  # a fresh file
+    t0 = time.time()
+    before = evaluate(policy, cfg, "sft")
+    rng = np.random.default_rng(cfg.seed + 1)         # alike on every rank
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    buffer = deque(maxlen=BUFFER)
+    meter = RLMeter(cfg)
+    evals = []
+    updates = cfg.episodes // ROLLOUT_BATCH
+    progress = Progress(updates, "rl", "updates")
+    u = 0
+    try:
+        for u in range(1, updates + 1):
+            t_u = time.time()
+            trajs, stats, t_rollout = rl_update(policy, ref, opt, cfg, buffer, u, rng, gen)
+            rec = meter.record(u, buffer, trajs, stats, time.time() - t_u, t_rollout)
+            log_metrics(metrics, rec)
+            progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"],
+                            ent=rec["entropy"])
+            if cfg.eval_every and u % cfg.eval_every == 0 and u < updates:
+                evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
+                log_metrics(metrics, dict(eval=evals[-1]))
+    except KeyboardInterrupt:
+        save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
+        sys.exit(f"\ninterrupted at update {u}: checkpoint saved to {ck_path}")
+    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
+    after = evaluate(policy, cfg, name)
+    return report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics)
+
+
+# ============================================================================ appendix: machinery
+# What the core calls but a reader of the paper can skip: data-parallel ranks and their launcher,
+# caches and checkpoints, metrics and progress lines, pictures, the bench and the CLI.
+
+# ---------------------------------------------------------------- data-parallel ranks
+# Every rank runs this same program on its share of the episodes and gradients; these helpers put
+# the shares back together in rank order, so each rank holds what one process would have held.
+# One process: each is the identity.
+def rank():
+    return tdist.get_rank() if tdist.is_initialized() else 0
+
+
+def n_ranks():
+    return tdist.get_world_size() if tdist.is_initialized() else 1
+
+
+def my_share(items, sizes=None):
+    """This rank's share of a list: contiguous, rank 0 the first; or, given sizes, balanced: the
+    largest first, each to the rank with the least so far (no rank waits long on another)."""
+    if sizes is None:
+        cut = [len(items) * r // n_ranks() for r in range(n_ranks() + 1)]
+        return items[cut[rank()]:cut[rank() + 1]]
+    load = [0] * n_ranks()
+    mine = []
+    for i in sorted(range(len(items)), key=lambda i: -sizes[i]):
+        r = int(np.argmin(load))
+        load[r] += sizes[i]
+        if r == rank():
+            mine.append(items[i])
+    return mine
+
+
+def gather_ranks(items, everywhere=True):
+    """The ranks' lists concatenated in rank order (the inverse of my_share), on every rank or on
+    rank 0 alone (None elsewhere: for data only rank 0 writes)."""
+    if n_ranks() == 1:
+        return items
+    parts = [None] * n_ranks()
+    if everywhere:
+        tdist.all_gather_object(parts, items)
+    else:
+        tdist.gather_object(items, parts if rank() == 0 else None, dst=0)
+    if parts[0] is None:
+        return None
+    return [x for p in parts for x in p]
+
+
+def all_cat(x):
+    """Rows of a tensor from every rank, concatenated in rank order, and where this rank's start."""
+    parts = gather_ranks([x.cpu()])
+    return torch.cat(parts).to(x.device), sum(len(p) for p in parts[:rank()])
+
+
+def sum_ranks(x):
+    """A number summed over ranks."""
+    return sum(gather_ranks([x]))
+
+
+def sync_grads(module):
+    """Sum every rank's gradients: each rank's loss is its share of the batch's sum, so the sum is
+    one process's gradient of the whole batch."""
+    if n_ranks() == 1:
+        return
+    ps = [p for p in module.parameters() if p.requires_grad]
+    flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).ravel() for p in ps])
+    tdist.all_reduce(flat)
+    for p, v in zip(ps, flat.split([p.numel() for p in ps])):
+        p.grad = v.view_as(p).clone()
+
+
+def broadcast_weights(module):
+    """Give every rank rank 0's weights."""
+    if n_ranks() == 1:
+        return
+    ps = list(module.parameters())
+    flat = torch.cat([p.data.ravel() for p in ps])
+    tdist.broadcast(flat, 0)
+    for p, v in zip(ps, flat.split([p.numel() for p in ps])):
+        p.data.copy_(v.view_as(p))
 
 
 def shared(fn, items, label, unit, everywhere=True, **show):
-    """[fn(x) for x in items], each rank doing its share, put together by gather; progress lines
-    (rank 0's share) show show's metrics of the results so far."""
-    mine, out = share(items), []
+    """[fn(x) for x in items], each rank doing its share, put together by gather_ranks; progress
+    lines (rank 0's share) show show's metrics of the results so far."""
+    mine = my_share(items)
+    out = []
     progress = Progress(len(mine), label, unit, per_rank=True)
     for x in mine:
         out.append(fn(x))
         progress.update(len(out), **{k: f(out) for k, f in show.items()})
-    return gather(out, everywhere)
+    return gather_ranks(out, everywhere)
 
 
-def source_key(first, last, *settings):
-    """A short hash of this file's sections `first` up to `last` and of settings: what a cache
-    (demonstrations, the pretrained encoder) depends on, so an edit there makes it anew."""
-    src, mark = open(__file__).read(), "# " + "=" * 76 + " "
-    return hashlib.sha1(f"{settings} {src[src.index(mark + first):src.index(mark + last)]}".encode()).hexdigest()[:10]
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def cores():
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def start_rank(device, r, n, url="env://"):
+    """Join the process group: gloo on CPU, nccl on CUDA (one GPU a rank); rank 0 alone prints."""
+    if device.type == "cuda":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", r)) % torch.cuda.device_count())
+    backend = "nccl" if device.type == "cuda" else "gloo"
+    tdist.init_process_group(backend, init_method=url, rank=r, world_size=n)
+    torch.set_num_threads(max(1, cores() // n))
+    if r:
+        sys.stdout = sys.stderr = open(os.devnull, "w")
+
+
+def _rank_main(r, n, port, device, fn, args, q):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches a rank once, from launch, as
+    signal.signal(signal.SIGTERM, _interrupt)      # SIGTERM
+    try:
+        start_rank(device, r, n, f"tcp://127.0.0.1:{port}")
+        q.put((r, True, fn(*args)))
+    except SystemExit as e:        # the code's own one-line error, or an interrupted run's notice
+        if isinstance(e.code, str):
+            q.put((r, False, e.code))
+        else:
+            q.put((r, False, f"error: rank {r} exited with code {e.code}"))
+    except KeyboardInterrupt:
+        q.put((r, False, "\ninterrupted"))
+    except Exception as e:
+        last = str(e).strip().splitlines()[-1] if str(e).strip() else ""
+        q.put((r, False, f"error: rank {r} failed: {type(e).__name__}: {last}"))
+    finally:
+        if tdist.is_initialized():
+            tdist.destroy_process_group()
+
+
+def launch(fn, n, *args, device=torch.device("cpu")):
+    """fn(*args) on n local processes joined by torch.distributed, each with its share of the cores;
+    returns every rank's result. A rank that fails ends them all with one line (exit 1), never a
+    hang; on Ctrl-C every rank saves what it has before the run ends.
+
+    A hand-written loop, not torch.multiprocessing.start_processes: that drops fn's return value
+    (no rank's result comes back), reports a failing rank as a ProcessRaisedException carrying
+    the child's whole traceback, not one line, and leaves Ctrl-C to the terminal's SIGINT, which
+    reaches each rank at its own moment with nothing to bound the wait for one stuck in a
+    collective another has left. Here Ctrl-C is passed on once (SIGTERM), every rank gets 30 s
+    to save, and what is left is killed."""
+    import multiprocessing
+    import socket
+    with socket.socket() as s:  # a free port on localhost for the rendezvous
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.SimpleQueue()
+    done = {}
+    failed = []
+    procs = [ctx.Process(target=_rank_main, args=(r, n, port, device, fn, args, q))
+             for r in range(n)]
+    for p in procs:
+        p.start()
+
+    def drain():  # every rank sends one message: (rank, ok, its result or its one-line error)
+        while not q.empty():
+            r, ok, value = q.get()
+            done[r] = (ok, value)
+        return sorted((r, v) for r, (ok, v) in done.items() if not ok)
+    try:
+        while len(done) < n and not failed:
+            failed = drain()
+            dead = [r for r, p in enumerate(procs) if p.exitcode not in (None, 0) and r not in done]
+            if dead and q.empty() and not failed:  # killed without a word (out of memory, a signal)
+                code = procs[dead[0]].exitcode
+                failed = [(dead[0], f"error: rank {dead[0]} died (exit code {code})")]
+            time.sleep(0.02)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: pass it on, and let each rank save what it has
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.join(30)
+        failed = drain() or [(0, "\ninterrupted")]
+    for p in procs:  # after a failure the rest stop at once: checkpoints are whole or not written
+        if failed:
+            p.kill()
+        p.join()
+    if failed:
+        sys.exit(failed[0][1])
+    return [done[r][1] for r in range(n)]
+
+
+# ---------------------------------------------------------------- perception pretraining
+# Our stand-in for the pretrained vision tower the paper's VLM brings: E learns for about a
+# minute from labels the raycaster gives for free (what each strip's columns hit, and how far).
+LABELS = len(OBJECTS) + 1 + len(ROOM_TYPES) + 2   # per strip: what (objects, none; wall), how far
+WHAT = slice(0, len(OBJECTS) + 1)                 # ... laid out: no object, then each category,
+WALL = slice(WHAT.stop, WHAT.stop + len(ROOM_TYPES))  # each room type's wall, the two log depths
+DEPTH = slice(WALL.stop, LABELS)
+PRETRAIN_SEEDS = 3_000_000     # training houses from here, 100 views each; one more in ten scores E
+
+
+def strip_labels(cols, strips):
+    """Per strip, from render's columns (N, IMG_W, 4): the share of its columns whose ray hits each
+    object category or none, the share hitting each room type's wall, the mean log depth of the
+    wall, and of the object where one shows (0 where none). (N, P, LABELS) float32."""
+    N = len(cols)
+    obj = cols[..., 0].astype(int)
+    room = cols[..., 1].astype(int)
+
+    def per_strip(x, P=strips):
+        return x.reshape(N, P, IMG_W // P, *x.shape[2:])
+    what = per_strip(np.eye(len(OBJECTS) + 1)[obj + 1]).mean(2)        # column 0: no object
+    wall = per_strip(np.eye(len(ROOM_TYPES))[room]).mean(2)
+    shows = per_strip(obj >= 0)
+    log_obj = per_strip(np.log(np.where(obj >= 0, cols[..., 2], 1.0)))
+    obj_depth = log_obj.sum(2) / np.maximum(shows.sum(2), 1)
+    wall_depth = per_strip(np.log(cols[..., 3])).mean(2)
+    labels = [what, wall, wall_depth[..., None], obj_depth[..., None]]
+    return np.concatenate(labels, -1).astype(np.float32)
+
+
+def random_views(seed, strips, n=100):
+    """n views of training house `seed` from random free poses (at the agent's headings): frames
+    (n, H, W, 3) and the labels of their `strips` strips. Perception pretraining's data."""
+    rng = np.random.default_rng(seed)
+    house = make_house(rng)
+    free = np.argwhere(Grid(house).free)
+    body = Body(house)
+    frames = []
+    cols = []
+    for iy, ix in free[rng.integers(len(free), size=n)]:
+        x, y = (ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL
+        body.place(x, y, int(rng.integers(360 // TURN_DEG)))
+        img, _, c = render(body, house)
+        frames.append(img)
+        cols.append(c)
+    return np.stack(frames), strip_labels(np.stack(cols), strips)
+
+
+def encoder_loss(pred, y):
+    """Soft cross-entropy on what the strip shows (objects, walls), squared error on the depths."""
+    def ce(p, q):
+        return -(q * F.log_softmax(p, -1)).sum(-1).mean()
+    return (ce(pred[..., WHAT], y[..., WHAT]) + ce(pred[..., WALL], y[..., WALL])
+            + F.mse_loss(pred[..., DEPTH], y[..., DEPTH]))
+
+
+def pretrain_encoder(cfg, device):
+    """Perception pretraining, cached in the run folder under a key of what it depends on. Returns
+    the frozen encoder and its report: held-out accuracy of the strip's main object category (on
+    strips showing one), of its wall's room type, and the seconds spent."""
+    torch.manual_seed(cfg.seed)
+    path = os.path.join(cfg.out, f"encoder-{encoder_key(cfg)}.pt")
+    encoder = Encoder(cfg.strips).to(device)
+    report = load_encoder(path, encoder, device)
+    if report is not None:
+        return encoder.requires_grad_(False).eval(), report
+    t0 = time.time()
+    houses = -(-cfg.views // 100)                      # to train on; then a tenth as many held out
+    first = PRETRAIN_SEEDS + cfg.seed * 10_000_000
+    seeds = [first + i for i in range(houses + max(1, houses // 10))]
+    make = functools.partial(random_views, strips=cfg.strips)
+    views = shared(make, seeds, "views", "houses")
+    frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
+    labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
+    n = 100 * houses                                   # views before n train E, the rest score it
+    head = nn.Linear(FEAT, LABELS).to(device)          # a linear probe: features linearly readable
+    params = [*encoder.parameters(), *head.parameters()]
+    opt = torch.optim.AdamW(params, lr=3e-3, weight_decay=0.0)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.pretrain_steps)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    progress = Progress(cfg.pretrain_steps, "pretrain", "steps")
+    for step in range(1, cfg.pretrain_steps + 1):
+        idx = my_share(torch.randint(n, (256,), generator=gen))            # this rank's part of 256
+        pred = head(encoder(frames[idx].to(device)))
+        loss = encoder_loss(pred, labels[idx].to(device)) * len(idx) / 256
+        opt.zero_grad()
+        loss.backward()
+        sync_grads(nn.ModuleList([encoder, head]))
+        opt.step()
+        sched.step()
+        progress.update(step, loss=loss.item())
+    with torch.no_grad():
+        pred = head(encoder(frames[n:].to(device))).cpu()
+    y = labels[n:]
+    objects = slice(1, WHAT.stop)                      # the categories, without "no object"
+    has = y[..., objects].sum(-1) > 0.5                # strips mostly showing an object
+    object_right = pred[..., objects].argmax(-1) == y[..., objects].argmax(-1)
+    wall_right = pred[..., WALL].argmax(-1) == y[..., WALL].argmax(-1)
+    report = dict(object_acc=float(object_right[has].float().mean()),
+                  wall_acc=float(wall_right.float().mean()),
+                  seconds=round(time.time() - t0, 1))
+    save_encoder(path, encoder, report)
+    return encoder.requires_grad_(False).eval(), report
+
+
+# ---------------------------------------------------------------- caches and checkpoints
+# What a cache depends on, named explicitly: the code it runs (functions and classes, hashed by
+# their source) and the module constants it reads (by name, hashed by value), plus its settings.
+# Moving or renaming a section changes no key; editing anything listed makes the cache anew.
+WORLD_CODE = (Obj, House, make_house, _place, surface_distance, Grid, goal_fields, Body, shade,
+              render)
+WORLD_CONSTANTS = ("ACTIONS", "STEP_M", "TURN_DEG", "AGENT_R", "CAM_H", "HFOV_DEG", "SUCCESS_M",
+                   "EVAL_STEPS", "SLACK", "SPL_BONUS", "ROOM_M", "WALL_R", "WALL_H", "DOOR_M",
+                   "CELL", "GRID_SIZES", "EXTRA_DOOR", "FAR_STARTS", "FAR_QUANTILE",
+                   "CATEGORIES", "OBJECTS", "ROOM_TYPES", "STRAY",
+                   "WALLS", "OBJS", "AGENT", "_OFF", "IMG_H", "IMG_W", "FOCAL", "COL_ANGLES",
+                   "CEILING", "FLOOR", "_BACKGROUND", "PALETTE", "HEIGHTS", "_RAYS", "_EDGES",
+                   "_BOTH")
+
+
+def cache_key(code, constants, *settings):
+    """A short hash of the source of `code`, the values of the module constants named in
+    `constants` and of settings."""
+    h = hashlib.sha1(repr(settings).encode())
+    for obj in code:
+        h.update(inspect.getsource(obj).encode())
+    for name in constants:
+        value = globals()[name]
+        h.update(name.encode())
+        h.update(value.tobytes() if isinstance(value, np.ndarray) else repr(value).encode())
+    return h.hexdigest()[:10]
+
+
+def demos_key(cfg):
+    """The demonstrations depend on the world, the episodes, the demonstrator and the format."""
+    code = WORLD_CODE + (episode, greedy_action, NavEnv, Demonstrator, demonstrate, make_demos,
+                         cached_demos)
+    constants = WORLD_CONSTANTS + ("CHECK_P", "CHECK_M", "CHECKS", "TRAIN_SEEDS", "DEMO_ARRAYS")
+    return cache_key(code, constants, cfg.seed, cfg.demos)
+
+
+def encoder_key(cfg):
+    """The pretrained encoder depends on the world's views, their labels and its training."""
+    code = WORLD_CODE + (Encoder, strip_labels, random_views, encoder_loss, pretrain_encoder)
+    constants = WORLD_CONSTANTS + ("FEAT", "LABELS", "WHAT", "WALL", "DEPTH", "PRETRAIN_SEEDS")
+    return cache_key(code, constants, cfg.seed, cfg.views, cfg.pretrain_steps, cfg.strips)
+
+
+def cached_demos(path, make):
+    """The demonstrations cached at path, else make() them: rank 0 receives them all and writes
+    the cache, which the other ranks then read."""
+    def load():
+        z = np.load(path)
+        ends = np.cumsum(z["lengths"])
+        arrays = zip(*(np.split(z[k], ends[:-1]) for k in DEMO_ARRAYS), z["cats"])
+        return [dict(zip(DEMO_ARRAYS, a), cat=int(c)) for *a, c in arrays]
+    try:
+        demos = load()
+        print(f"loaded {len(demos)} demonstrations from {path}")
+        return demos
+    except FileNotFoundError:
+        pass
+    except Exception as e:  # a torn or foreign file: make it again
+        print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
+    demos = make()
+    if rank() == 0:  # which writes the cache the other ranks then read
+        lengths = np.array([len(d["actions"]) for d in demos])
+        cats = np.array([d["cat"] for d in demos])
+        steps = {k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}
+        save_atomic(path, lambda f: np.savez(f, lengths=lengths, cats=cats, **steps))
+        print(f"demonstrator: {100 * np.mean([d['success'] for d in demos]):.1f} % success, "
+              f"{lengths.mean():.0f} steps on average; cached in {path}")
+    if n_ranks() > 1:
+        tdist.barrier()
+    if rank():
+        return load()
+    return [dict({k: d[k] for k in DEMO_ARRAYS}, cat=d["cat"]) for d in demos]
+
+
+def load_encoder(path, encoder, device):
+    """Load the pretrained encoder cached at path into `encoder` and return its report; None if
+    there is none (or it is torn or foreign: then it is made again)."""
+    if not os.path.exists(path):
+        return None
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+        encoder.load_state_dict(ck["encoder"])
+    except Exception as e:  # a torn or foreign file: make it again
+        print(f"encoder cache {path} unreadable ({type(e).__name__}); pretraining again")
+        return None
+    print(f"loaded the pretrained encoder from {path} (held-out object accuracy "
+          f"{100 * ck['report']['object_acc']:.1f} %)")
+    return ck["report"]
+
+
+def save_encoder(path, encoder, report):
+    save_atomic(path, lambda f: torch.save(dict(encoder=encoder.state_dict(), report=report), f))
+    print(f"encoder: held-out strips, main object {100 * report['object_acc']:.1f} % right, "
+          f"wall's room type {100 * report['wall_acc']:.1f} %; {report['seconds']:.0f} s; "
+          f"cached in {path}")
 
 
 def save_atomic(path, write):
@@ -1531,32 +2058,16 @@ def save_atomic(path, write):
     os.replace(tmp, path)
 
 
-def log_metrics(path, record, mode="a"):
-    if rank():
-        return
-    with open(path, mode) as f:
-        f.write(json.dumps(record) + "\n" if record else "")
-
-
-def finish(stage, summary, metrics_path=None):
-    """Every stage ends with one JSON line of its headline figures (also the metrics file's last)."""
-    summary = {"stage": stage, **summary}
-    if metrics_path:
-        log_metrics(metrics_path, summary)
-        if rank() == 0:  # (the others might read the metrics file half-written)
-            print(f"curves:     {learning_curves(os.path.dirname(metrics_path))}")
-    print(json.dumps(summary))
-    return summary
-
-
 def digest(module):
-    """A fingerprint of a module's weights: the frozen encoder must be the one the policy learned on."""
-    return hashlib.sha1(b"".join(t.cpu().numpy().tobytes() for t in module.state_dict().values())).hexdigest()[:16]
+    """A fingerprint of a module's weights: the frozen encoder must be the one the policy learned
+    on."""
+    data = b"".join(t.cpu().numpy().tobytes() for t in module.state_dict().values())
+    return hashlib.sha1(data).hexdigest()[:16]
 
 
 def save_checkpoint(path, policy, opt, cfg, **extra):
-    state = dict(model=policy.state_dict(), dims=policy.dims, encoder=digest(policy.encoder), optimizer=opt.state_dict(),
-                 config=dataclasses.asdict(cfg), **extra)
+    state = dict(model=policy.state_dict(), dims=policy.dims, encoder=digest(policy.encoder),
+                 optimizer=opt.state_dict(), config=dataclasses.asdict(cfg), **extra)
     save_atomic(path, lambda f: torch.save(state, f))
 
 
@@ -1569,147 +2080,217 @@ def load_checkpoint(path, device, make_with):
         policy = Policy(**ck["dims"]).to(device)
         policy.load_state_dict(ck["model"])
     except Exception as e:
-        sys.exit(f"error: {path} is not a readable longnav checkpoint ({type(e).__name__}: {str(e)[:120]}); "
-                 f"delete it and run: {make_with}")
+        sys.exit(f"error: {path} is not a readable longnav checkpoint ({type(e).__name__}: "
+                 f"{str(e)[:120]}); delete it and run: {make_with}")
     if ck.get("encoder") != digest(policy.encoder):
-        sys.exit(f"error: the vision encoder in {path} is not the one its policy learned on (fingerprint "
-                 f"{digest(policy.encoder)}, recorded {ck.get('encoder')}); make it anew with: {make_with}")
+        sys.exit(f"error: the vision encoder in {path} is not the one its policy learned on "
+                 f"(fingerprint {digest(policy.encoder)}, recorded {ck.get('encoder')}); make it "
+                 f"anew with: {make_with}")
     return policy, ck
 
 
-def pick_device(name):
-    if name == "cuda" and not torch.cuda.is_available():
-        sys.exit("error: --device cuda asked for, but torch sees no CUDA device")
-    return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
+# ---------------------------------------------------------------- metrics and progress lines
+class Progress:
+    """A line every few seconds: done/total, metrics, throughput and ETA."""
+
+    def __init__(self, total, label, unit, every=3.0, per_rank=False):
+        if per_rank and n_ranks() > 1:  # counting rank 0's share
+            label += f", rank 0 of {n_ranks()}"
+        self.total, self.label, self.unit, self.every = total, label, unit, every
+        self.t0 = self.last = time.time()
+
+    def update(self, done, **metrics):
+        now = time.time()
+        if now - self.last < self.every and done < self.total:
+            return
+        self.last = now
+        rate = done / max(now - self.t0, 1e-9)
+        eta = (self.total - done) / max(rate, 1e-9)
+        shown = "".join(f" {k} {v:.3g}" for k, v in metrics.items())
+        print(f"[{self.label}] {done}/{self.total}{shown} | {rate:.3g} {self.unit}/s | "
+              f"ETA {eta:.0f}s", flush=True)
 
 
-def stage_sft(cfg, device):
-    t0 = time.time()
-    demos = make_demos(cfg)
-    encoder, pretrained = pretrain_encoder(cfg, device)
-    torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same seed, the same policy
-    policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
-    policy.encoder.load_state_dict(encoder.state_dict())
-    sync(policy)                                       # every rank starts from rank 0's weights
+def log_metrics(path, record, mode="a"):
+    if rank():
+        return
+    with open(path, mode) as f:
+        f.write(json.dumps(record) + "\n" if record else "")
+
+
+def finish(stage, summary, metrics_path=None):
+    """Every stage ends with one JSON line of its headline figures (the metrics file's last)."""
+    summary = {"stage": stage, **summary}
+    if metrics_path:
+        log_metrics(metrics_path, summary)
+        if rank() == 0:  # (the others might read the metrics file half-written)
+            print(f"curves:     {learning_curves(os.path.dirname(metrics_path))}")
+    print(json.dumps(summary))
+    return summary
+
+
+def table(rows):
+    """Print rows of (name, summary) in the shape of the paper's Table (multi-turn)."""
+    n = rows[0][1]
+    last = EVAL_SEEDS + n['episodes'] - 1
+    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{last}), SR / SPL in %:")
+    lines = [f"{'':<22}{'Overall':>14}{'<50':>14}{'50-200':>14}{'>200':>14}",
+             f"{'':<22}" + "      SR   SPL" * 4]
+    for name, m in rows:
+        cells = [m] + [m["bins"][b] for b in BINS]
+        lines.append(f"{name:<22}" + "".join(f"  {c['sr']:6.1f}{c['spl']:6.1f}" for c in cells))
+    cells = [n] + [n["bins"][b] for b in BINS]
+    lines.append(f"{'episodes':<22}" + "".join(f"{c['episodes']:>14}" for c in cells))
+    print("\n".join(lines))
+
+
+@torch.no_grad()
+def instruction_check(policy, cfg, n=30):
+    """Does the policy read its instruction? On n demonstrations in houses used neither for
+    training nor for evaluation: the mean p(STOP) at the demonstrator's STOP steps with the right
+    goal, and with each of the five wrong ones. A grounded policy seldom stops beside an object it
+    was not asked for; one that learned "stop close to something" scores both alike."""
+    demos = [demonstrate(CHECK_SEEDS + i) for i in range(n)]
     demos = attach_features(policy, demos, cfg.delta)
+    stops = np.concatenate([d["actions"] for d in demos]) == STOP
+    stop = torch.as_tensor(stops, device=policy.device)
+    p = []
+    for shift in range(len(CATEGORIES)):
+        goals = [dict(d, cat=(d["cat"] + shift) % len(CATEGORIES)) for d in demos]
+        logits, is_act, _ = policy(goals)
+        p.append(float(F.softmax(logits[is_act], -1)[stop, STOP].mean()))
+    return dict(right=p[0], wrong=float(np.mean(p[1:])))
+
+
+def describe(policy, demos, delta):
     kept = np.mean(np.concatenate([d["keep"][1:].ravel() for d in demos]))
-    print(f"policy: {sum(p.numel() for p in policy.trainable()):,} trainable parameters beside the frozen encoder's "
-          f"{sum(p.numel() for p in policy.encoder.parameters()):,}; delta {cfg.delta} keeps {100 * kept:.0f} % of "
-          f"visual tokens after the first frame")
-    ck_path, metrics = os.path.join(cfg.out, "sft.pt"), os.path.join(cfg.out, "sft.jsonl")
-    log_metrics(metrics, None, "w")  # a fresh file
-    untrained = evaluate(policy, cfg, "untrained")
-    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.lr, weight_decay=0.01)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.sft_steps)  # linear decay
-    sampler = LengthSampler([len(d["actions"]) for d in demos], cfg.sampling, np.random.default_rng(cfg.seed))
-    progress, losses, step = Progress(cfg.sft_steps, "sft", "steps"), [], 0
-    try:
-        for step in range(1, cfg.sft_steps + 1):
-            batch = [demos[i] for i in sampler(cfg.batch)]
-            mine = share(batch, [len(d["actions"]) for d in batch])  # this rank's trajectories
-            loss, slots = il_step(policy, opt, mine, sum(len(d["actions"]) for d in batch))
-            sched.step()
-            losses.append(total(loss))
-            tokens = int(total(slots))
-            log_metrics(metrics, dict(step=step, loss=losses[-1], tokens=tokens, lr=sched.get_last_lr()[0]))
-            progress.update(step, loss=np.mean(losses[-20:]))
-    except KeyboardInterrupt:
-        save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
-        sys.exit(f"\ninterrupted at step {step}: checkpoint saved to {ck_path}")
-    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
-    trained = evaluate(policy, cfg, "sft")
-    check = instruction_check(policy, cfg, min(30, cfg.demos))
+    trainable = sum(p.numel() for p in policy.trainable())
+    frozen = sum(p.numel() for p in policy.encoder.parameters())
+    print(f"policy: {trainable:,} trainable parameters beside the frozen encoder's {frozen:,}; "
+          f"delta {delta} keeps {100 * kept:.0f} % of visual tokens after the first frame")
+
+
+def report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics):
     table([("No Training", untrained), (f"SFT ({cfg.sampling})", trained)])
-    print(f"instruction check: p(STOP) at the demonstrator's stops {check['right']:.3f} with the right goal, "
-          f"{check['wrong']:.3f} with a wrong one (a grounded policy: far lower)")
+    print(f"instruction check: p(STOP) at the demonstrator's stops {check['right']:.3f} with the "
+          f"right goal, {check['wrong']:.3f} with a wrong one (a grounded policy: far lower)")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
-    return finish("sft", dict(untrained=untrained, trained=trained, instruction=check, loss_first=losses[0], loss_last=float(np.mean(losses[-20:])),
-                              encoder_accuracy=dict(object=pretrained["object_acc"], wall=pretrained["wall_acc"]),
-                              pretrain_seconds=pretrained["seconds"], seconds=round(time.time() - t0, 1)), metrics)
+    accuracy = dict(object=pretrained["object_acc"], wall=pretrained["wall_acc"])
+    return finish("sft", dict(untrained=untrained, trained=trained, instruction=check,
+                              loss_first=losses[0], loss_last=float(np.mean(losses[-20:])),
+                              encoder_accuracy=accuracy, pretrain_seconds=pretrained["seconds"],
+                              seconds=round(time.time() - t0, 1)), metrics)
 
 
-def stage_rl(cfg, device):
-    torch.manual_seed(cfg.seed)
-    sft_path = os.path.join(cfg.out, "sft.pt")
-    policy, _ = load_checkpoint(sft_path, device, f"python longnav.py --stage sft --out {cfg.out}")
-    ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT reference
-    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
-    name = f"rl-{cfg.kernel}" + (f"-s{cfg.sigma:g}" if cfg.kernel in GAUSSIAN else "") + ("-sparse" if cfg.reward == "sparse" else "")
-    ck_path, metrics = os.path.join(cfg.out, name + ".pt"), os.path.join(cfg.out, name + ".jsonl")
-    log_metrics(metrics, None, "w")  # a fresh file
-    t0 = time.time()
-    before = evaluate(policy, cfg, "sft")
-    rng, gen = np.random.default_rng(cfg.seed + 1), torch.Generator().manual_seed(cfg.seed + 1)  # alike on every rank
-    buffer, ve = deque(maxlen=BUFFER), {k: {b: [0.0, 0] for b in ("all", "t<200", "t>=200")} for k in KERNELS}
-    updates, evals, corr = cfg.episodes // ROLLOUT_BATCH, [], []
-    progress, u = Progress(updates, "rl", "updates"), 0
-    try:
-        for u in range(1, updates + 1):
-            t_u = time.time()
-            ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // cfg.group_size)
-            seeds = [int(s) for s in np.repeat(ep, cfg.group_size)][:ROLLOUT_BATCH]
-            seeds += [int(s) for s in ep[:ROLLOUT_BATCH - len(seeds)]]
-            mine = share(list(range(ROLLOUT_BATCH)))       # this rank's rollouts; then every rank has all
-            trajs = gather(rollout(policy, [seeds[i] for i in mine], [(cfg.seed, u, i) for i in mine], RL_STEPS, cfg.delta,
-                                   rows=ROLLOUT_BATCH, record=True))
-            t_rollout = time.time() - t_u
-            for tr in trajs:
-                if cfg.reward == "sparse":  # the paper's REINFORCE++ row: 1/0 outcome reward
-                    tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
-                buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
-            rewards, groups, dists = zip(*buffer)
-            # every kernel on this same buffer: trains with cfg.kernel's A, compares VE without run-to-run noise
-            est = {k: hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, loo=True, outcome=False, norm="batch",
-                                      dists=dists) for k in KERNELS}
-            A, ve_u = est[cfg.kernel][0], {k: value_error(*est[k][1:]) for k in KERNELS}
-            ve_mean = {k: {b: float(e.mean()) if len(e) else None for b, e in v.items()} for k, v in ve_u.items()}
-            for k in KERNELS:
-                for b, e in ve_u[k].items():                              # running sums and counts
-                    ve[k][b][0], ve[k][b][1] = ve[k][b][0] + e.sum(), ve[k][b][1] + len(e)
-            G = est[cfg.kernel][1]
-            corr.append((correlation(G, [np.arange(len(g)) for g in G]), correlation(G, [t["dist"][:-1] for t in trajs])))
-            stats = [s for _ in range(cfg.ppo_epochs) for s in ppo_update(policy, ref, opt, trajs, A, rng.permutation(len(trajs)), gen)]
-            wall = time.time() - t_u
-            rec = dict(update=u, episodes=u * ROLLOUT_BATCH, sr=100 * float(np.mean([t["success"] for t in trajs])),
-                       ret=float(np.mean([t["rewards"].sum() for t in trajs])), steps=float(np.mean([len(t["actions"]) for t in trajs])),
-                       seconds=round(wall, 2), rollout_share=round(t_rollout / wall, 3), corr_t=corr[-1][0], corr_d=corr[-1][1],
-                       **{"ve" + ("" if b == "all" else "_" + b): x for b, x in ve_mean[cfg.kernel].items()}, ve_by_kernel=ve_mean,
-                       **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
-            log_metrics(metrics, rec)
-            progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"], ent=rec["entropy"])
-            if cfg.eval_every and u % cfg.eval_every == 0 and u < updates:
-                evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
-                log_metrics(metrics, dict(eval=evals[-1]))
-    except KeyboardInterrupt:
-        save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
-        sys.exit(f"\ninterrupted at update {u}: checkpoint saved to {ck_path}")
-    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
-    after = evaluate(policy, cfg, name)
-    label = {"constant": "HAPO (sigma=inf)", "trajectory": "HAPO (per-traj)", "timestep": f"HAPO (sigma={cfg.sigma:g})",
+def value_error(G, V):
+    """The paper's VE (Tab. Horizon): |G - V| at every step, overall and split at t = 200."""
+    err = np.abs(np.concatenate(G) - np.concatenate(V))
+    t = np.concatenate([np.arange(len(g)) for g in G])
+    return {"all": err, "t<200": err[t < 200], "t>=200": err[t >= 200]}
+
+
+def correlation(G, feature):
+    """Pearson correlation of the returns G with a step feature, over all steps of trajectories
+    (the paper's case for the timestep feature: elapsed steps 0.24, distance to the goal 0.09)."""
+    g = np.concatenate(G)
+    f = np.concatenate(feature).astype(float)
+    return float(np.corrcoef(g, f)[0, 1]) if g.std() > 0 and f.std() > 0 else 0.0
+
+
+class RLMeter:
+    """What an RL run measures beside training, on the same buffers: every kernel's value error
+    (so kernels compare without run-to-run noise; the trained kernel's with the run's own
+    estimator, the others with HAPO's), and the returns' correlation with the steps taken and
+    with the goal's distance."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.ve = {k: {b: [0.0, 0] for b in ("all", "t<200", "t>=200")} for k in KERNELS}
+        self.corr = []
+
+    def record(self, u, buffer, trajs, stats, seconds, t_rollout):
+        """The update's metrics record; adds its value errors to the run's sums."""
+        cfg = self.cfg
+        rewards, groups, dists = zip(*buffer)
+        est = {}
+        for k in KERNELS:
+            kw = estimator(cfg) if k == cfg.kernel else dict(estimator(cfg), kernel=k, loo=True)
+            est[k] = hapo_advantages(rewards, groups, len(trajs), dists=dists, **kw)
+        ve_u = {k: value_error(*est[k][1:]) for k in KERNELS}
+        ve_mean = {k: {b: float(e.mean()) if len(e) else None for b, e in v.items()}
+                   for k, v in ve_u.items()}
+        for k in KERNELS:
+            for b, e in ve_u[k].items():                              # running sums and counts
+                self.ve[k][b][0] += e.sum()
+                self.ve[k][b][1] += len(e)
+        G = est[cfg.kernel][1]
+        corr_t = correlation(G, [np.arange(len(g)) for g in G])
+        corr_d = correlation(G, [t["dist"][:-1] for t in trajs])
+        self.corr.append((corr_t, corr_d))
+        ve = {"ve" + ("" if b == "all" else "_" + b): x for b, x in ve_mean[cfg.kernel].items()}
+        return dict(update=u, episodes=u * ROLLOUT_BATCH,
+                    sr=100 * float(np.mean([t["success"] for t in trajs])),
+                    ret=float(np.mean([t["rewards"].sum() for t in trajs])),
+                    steps=float(np.mean([len(t["actions"]) for t in trajs])),
+                    seconds=round(seconds, 2), rollout_share=round(t_rollout / seconds, 3),
+                    corr_t=corr_t, corr_d=corr_d, **ve, ve_by_kernel=ve_mean,
+                    **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
+
+    def value_errors(self):
+        """The run's value error of each kernel: its sums over every update's steps."""
+        return {k: {b: float(s / n) if n else None for b, (s, n) in v.items()}
+                for k, v in self.ve.items()}
+
+
+def run_name(cfg):
+    name = f"rl-{cfg.kernel}"
+    if cfg.kernel in GAUSSIAN:
+        name += f"-s{cfg.sigma:g}"
+    if cfg.reward == "sparse":
+        name += "-sparse"
+    return name
+
+
+def row_label(cfg):
+    """The run's row in the paper's Table III."""
+    label = {"constant": "HAPO (sigma=inf)", "trajectory": "HAPO (per-traj)",
+             "timestep": f"HAPO (sigma={cfg.sigma:g})",
              "distance": f"HAPO (distance, {cfg.sigma:g})"}[cfg.kernel]
     if cfg.reward == "sparse":  # the paper's REINFORCE++ row: one baseline for all, 1/0 outcome
-        label = "REINFORCE++ (sparse)" if cfg.kernel == "constant" else label + " sparse"
+        return "REINFORCE++ (sparse)" if cfg.kernel == "constant" else label + " sparse"
+    return label
+
+
+def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
+    label = row_label(cfg)
     table([("SFT", before), (label, after)])
-    by_kernel = {k: {b: float(s / n) if n else None for b, (s, n) in v.items()} for k, v in ve.items()}
+    by_kernel = meter.value_errors()
     print("value error |G - V| of each kernel's baseline on the same buffers (trained with: *):")
     for k, v in by_kernel.items():
-        print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()))
-    corr_G = dict(zip(("timestep", "distance"), np.mean(corr, 0).tolist()))   # the run's mean of each update's
-    print(f"correlation of the returns G with the steps taken {corr_G['timestep']:.3f}, with the goal's distance {corr_G['distance']:.3f}")
+        cells = [f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()]
+        print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(cells))
+    # the run's mean of the updates' correlations
+    corr_G = dict(zip(("timestep", "distance"), np.mean(meter.corr, 0).tolist()))
+    print(f"correlation of the returns G with the steps taken {corr_G['timestep']:.3f}, with the "
+          f"goal's distance {corr_G['distance']:.3f}")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
-    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if cfg.kernel in GAUSSIAN else None, reward=cfg.reward,
-                             row=label, before=before, after=after, value_error=by_kernel[cfg.kernel],
-                             value_error_by_kernel=by_kernel, return_correlation=corr_G, episodes=u * ROLLOUT_BATCH, evals=evals,
+    sigma = cfg.sigma if cfg.kernel in GAUSSIAN else None
+    return finish("rl", dict(kernel=cfg.kernel, sigma=sigma, reward=cfg.reward, row=label,
+                             before=before, after=after, value_error=by_kernel[cfg.kernel],
+                             value_error_by_kernel=by_kernel, return_correlation=corr_G,
+                             episodes=u * ROLLOUT_BATCH, evals=evals,
                              seconds=round(time.time() - t0, 1)), metrics)
 
 
+# ---------------------------------------------------------------- pictures
 def write_png(path, img):
     """RGB uint8 (H, W, 3) to PNG with zlib and struct only."""
     h, w, _ = img.shape
     raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
 
     def chunk(tag, data):
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+        crc = zlib.crc32(tag + data) & 0xFFFFFFFF
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", crc)
     png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
     save_atomic(path, lambda f: f.write(png))
@@ -1723,13 +2304,15 @@ def draw_map(house, path, cat, px=20):
     ys, xs = (np.mgrid[0:img.shape[0], 0:img.shape[1]] + 0.5) / px
     for r, t in enumerate(house.types):
         x0, y0 = (r % house.cols) * ROOM_M, (r // house.cols) * ROOM_M
-        img[(xs >= x0) & (xs < x0 + ROOM_M) & (ys >= y0) & (ys < y0 + ROOM_M)] = 0.45 * np.array(ROOM_TYPES[t][0]) + 120
+        room = (xs >= x0) & (xs < x0 + ROOM_M) & (ys >= y0) & (ys < y0 + ROOM_M)
+        img[room] = 0.45 * np.array(ROOM_TYPES[t][0]) + 120
     box, radius = house.boxes
+    n_walls = len(house.walls)
     for (x, y, hx, hy), r, i in zip(box, radius, range(len(box))):
         d = np.hypot(np.maximum(np.abs(xs - x) - hx, 0), np.maximum(np.abs(ys - y) - hy, 0)) - r
-        if i >= len(house.walls) and house.objects[i - len(house.walls)].cat == cat:
-            img[(d <= 0.12) & (d > 0)] = 255                                      # frame the targets
-        img[d <= 0] = OBJECTS[house.objects[i - len(house.walls)].cat][0] if i >= len(house.walls) else 30
+        if i >= n_walls and house.objects[i - n_walls].cat == cat:
+            img[(d <= 0.12) & (d > 0)] = 255                                      # frame targets
+        img[d <= 0] = OBJECTS[house.objects[i - n_walls].cat][0] if i >= n_walls else 30
     for k, (x, y) in enumerate(path):
         g = 60 + 195 * k / max(len(path) - 1, 1)
         img[np.hypot(xs - x, ys - y) < 0.07] = (g, 30, 255 - g)
@@ -1740,10 +2323,12 @@ def draw_map(house, path, cat, px=20):
 
 # a 3 x 5 pixel font for the plots' labels: each glyph's rows, 3 bits each, top row first
 FONT = dict(zip("0123456789abcdefghijklmnopqrstuvwxyz.-%()=,/:<>+_ ", [
-    31599, 11415, 29671, 29647, 23497, 31183, 31215, 29330, 31727, 31695, 11245, 27566, 14627, 27502, 31143, 31140,
-    14699, 23533, 29847, 4714, 23469, 18727, 24557, 27501, 11114, 27556, 11123, 27565, 14478, 29842, 23407, 23402,
-    23549, 23213, 23186, 29351, 2, 448, 21157, 5265, 17556, 3640, 20, 4772, 1040, 5393, 17492, 1488, 7, 0]))
-COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)]
+    31599, 11415, 29671, 29647, 23497, 31183, 31215, 29330, 31727, 31695, 11245, 27566, 14627,
+    27502, 31143, 31140, 14699, 23533, 29847, 4714, 23469, 18727, 24557, 27501, 11114, 27556,
+    11123, 27565, 14478, 29842, 23407, 23402, 23549, 23213, 23186, 29351, 2, 448, 21157, 5265,
+    17556, 3640, 20, 4772, 1040, 5393, 17492, 1488, 7, 0]))
+COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14),
+           (23, 190, 207)]
 
 
 def draw_text(img, x, y, text, colour=(0, 0, 0), s=2):
@@ -1757,17 +2342,26 @@ def draw_text(img, x, y, text, colour=(0, 0, 0), s=2):
 
 def plot(title, series, xlabel, w=420, h=300):
     """One panel: series of (label, xs, ys, marker) as lines, or squares in the colour of the line
-    before (marker), axes spanning the data's range exactly, its ends and middle as ticks, a legend."""
+    before (marker), axes spanning the data's range exactly, its ends and middle as ticks, a
+    legend."""
     img = np.full((h, w, 3), 255, np.uint8)
     x0, x1, y0, y1 = 56, w - 12, 30, h - 34                    # the plot box, in pixels
-    xs, ys = np.concatenate([s[1] for s in series]).astype(float), np.concatenate([s[2] for s in series]).astype(float)
-    (xa, xb), (ya, yb) = (xs.min(), xs.max() + (xs.max() == xs.min())), (ys.min(), ys.max() + (ys.max() == ys.min()))
-    px = lambda x: x0 + (np.asarray(x, float) - xa) / (xb - xa) * (x1 - x0)
-    py = lambda y: y1 - (np.asarray(y, float) - ya) / (yb - ya) * (y1 - y0)
-    img[y0:y1 + 1, [x0, x1]] = img[[y0, y1], x0:x1 + 1] = 0
+    xs = np.concatenate([s[1] for s in series]).astype(float)
+    ys = np.concatenate([s[2] for s in series]).astype(float)
+    xa, xb = xs.min(), xs.max() + (xs.max() == xs.min())       # a flat range: one unit wide
+    ya, yb = ys.min(), ys.max() + (ys.max() == ys.min())
+
+    def px(x):
+        return x0 + (np.asarray(x, float) - xa) / (xb - xa) * (x1 - x0)
+
+    def py(y):
+        return y1 - (np.asarray(y, float) - ya) / (yb - ya) * (y1 - y0)
+    img[y0:y1 + 1, [x0, x1]] = 0
+    img[[y0, y1], x0:x1 + 1] = 0
     for v in (xa, (xa + xb) / 2, xb):
         img[y1:y1 + 5, int(px(v))] = 0
-        draw_text(img, min(int(px(v)) - 4 * len(f"{v:.4g}"), w - 8 * len(f"{v:.4g}")), y1 + 8, f"{v:.4g}")
+        tick = f"{v:.4g}"
+        draw_text(img, min(int(px(v)) - 4 * len(tick), w - 8 * len(tick)), y1 + 8, tick)
     for v in (ya, (ya + yb) / 2, yb):
         img[int(py(v)), x0 - 5:x0] = 0
         draw_text(img, x0 - 8 - 8 * len(f"{v:.3g}"), int(py(v)) - 5, f"{v:.3g}")
@@ -1776,7 +2370,9 @@ def plot(title, series, xlabel, w=420, h=300):
     lines = -1
     for k, (label, sx, sy, marker) in enumerate(series):
         lines += not marker
-        c, (u, v), ly = COLOURS[lines % len(COLOURS)], (px(sx), py(sy)), y0 + 8 + 14 * k
+        c = COLOURS[lines % len(COLOURS)]
+        u, v = px(sx), py(sy)
+        ly = y0 + 8 + 14 * k
         if marker:
             for a, b in zip(u.astype(int), v.astype(int)):
                 img[b - 3:b + 4, a - 3:a + 4] = c
@@ -1793,7 +2389,8 @@ def plot(title, series, xlabel, w=420, h=300):
 
 
 def binned(xs, ys, k):
-    """Means of consecutive blocks of k points (the last may be shorter): a readable curve of noisy data."""
+    """Means of consecutive blocks of k points (the last may be shorter): a readable curve of noisy
+    data."""
     cut = np.arange(0, len(xs), k)
     n = np.diff(np.r_[cut, len(xs)])
     return np.add.reduceat(xs, cut) / n, np.add.reduceat(ys, cut) / n
@@ -1803,29 +2400,43 @@ def learning_curves(out):
     """curves.png from the run folder's metrics: imitation loss by step; per RL run, rollout SR
     (lines) and held-out SR (squares) by episode; each kernel's value error by update."""
     def read(f):  # the file's records (none if it is absent); a line torn by a kill is skipped
-        recs, path = [], os.path.join(out, f)
+        recs = []
+        path = os.path.join(out, f)
         for line in open(path) if os.path.exists(path) else []:
             with contextlib.suppress(ValueError):
                 recs.append(json.loads(line))
         return recs
-    arr = lambda recs, key: np.array([r[key] for r in recs], float)
-    steps, panels, sr, ve = [r for r in read("sft.jsonl") if "step" in r], [], [], []
+
+    def arr(recs, key):
+        return np.array([r[key] for r in recs], float)
+    steps = [r for r in read("sft.jsonl") if "step" in r]
+    panels = []
+    sr = []
+    ve = []
     if steps:
-        panels.append(plot("imitation loss", [("loss", *binned(arr(steps, "step"), arr(steps, "loss"), 50), False)], "step"))
+        loss = binned(arr(steps, "step"), arr(steps, "loss"), 50)
+        panels.append(plot("imitation loss", [("loss", *loss, False)], "step"))
     for f in sorted(f for f in os.listdir(out) if f.startswith("rl-") and f.endswith(".jsonl")):
-        recs, name = read(f), f[3:-6]
-        ups, end = [r for r in recs if "update" in r], [r for r in recs if r.get("stage") == "rl"]
+        recs = read(f)
+        name = f[3:-6]
+        ups = [r for r in recs if "update" in r]
+        end = [r for r in recs if r.get("stage") == "rl"]
         if not ups:
             continue
         sr.append((name + " rollout", *binned(arr(ups, "episodes"), arr(ups, "sr"), 25), False))
         if end:  # held-out SR before, at each --eval-every, after
-            held = [(0, end[0]["before"]["sr"])] + [(e["update"] * ROLLOUT_BATCH, e["sr"]) for e in end[0]["evals"]]
-            sr.append((name + " held-out", *np.array(held + [(end[0]["episodes"], end[0]["after"]["sr"])]).T, True))
+            held = [(0, end[0]["before"]["sr"])]
+            held += [(e["update"] * ROLLOUT_BATCH, e["sr"]) for e in end[0]["evals"]]
+            held += [(end[0]["episodes"], end[0]["after"]["sr"])]
+            sr.append((name + " held-out", *np.array(held).T, True))
         if not ve or name.startswith("timestep"):  # the default kernel's run, where present
-            ve, ve_run = [(k, *binned(arr(ups, "update"), np.array([r["ve_by_kernel"][k]["all"] for r in ups]), 10), False)
-                          for k in ups[0]["ve_by_kernel"]], name
+            ve_run = name
+            ve = [(k, *binned(arr(ups, "update"), np.array([r["ve_by_kernel"][k]["all"]
+                                                            for r in ups]), 10), False)
+                  for k in ups[0]["ve_by_kernel"]]
     if sr:
-        panels += [plot("rl: success rate %", sr, "episodes"), plot(f"value error, {ve_run} buffers", ve, "update")]
+        panels += [plot("rl: success rate %", sr, "episodes"),
+                   plot(f"value error, {ve_run} buffers", ve, "update")]
     if not panels:
         return None
     path = os.path.join(out, "curves.png")
@@ -1834,15 +2445,27 @@ def learning_curves(out):
 
 
 def walk(seed, actions):
-    """Replay actions in episode seed: the frames seen before each action and the positions walked."""
+    """Replay actions in episode seed: the frames seen before each action and the positions
+    walked."""
     env = NavEnv()
     obs, _ = env.reset(seed)
-    frames, path = [obs["rgb"]], [env.body.pos]
+    frames = [obs["rgb"]]
+    path = [env.body.pos]
     for a in actions:
         obs, *_ = env.step(int(a))
         frames.append(obs["rgb"])
         path.append(env.body.pos)
     return frames[:len(actions)], path
+
+
+def tile(frames, k=16, per_row=4):
+    """k of the frames, evenly spaced, 3x enlarged with a white margin, per_row a row."""
+    pick = np.linspace(0, len(frames) - 1, min(k, len(frames))).round().astype(int)
+    tiles = [np.pad(frames[i].repeat(3, 0).repeat(3, 1), ((2, 2), (2, 2), (0, 0)),
+                    constant_values=255) for i in pick]
+    tiles += [np.full_like(tiles[0], 255)] * (-len(tiles) % per_row)
+    rows = [np.concatenate(tiles[r:r + per_row], 1) for r in range(0, len(tiles), per_row)]
+    return np.concatenate(rows, 0)
 
 
 def stage_show(cfg, device):
@@ -1851,42 +2474,51 @@ def stage_show(cfg, device):
     saw; and the learning curves of the folder's metrics."""
     d = demonstrate(cfg.seed)
     h, _, category, *_ = episode(cfg.seed)
-    maps, strips, walkers = [draw_map(h, d["path"], category)], [d["frames"]], ["demonstrator"]
-    print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house ({', '.join(h.types)}); "
-          f"oracle horizon {d['oracle']} ({horizon_bin(d['oracle'])})")
-    print(f"demonstrator: {'success' if d['success'] else 'failure'} in {len(d['actions'])} steps, SPL {d['spl']:.2f}")
-    rl = sorted((os.path.join(cfg.out, f) for f in os.listdir(cfg.out) if f.startswith("rl-") and f.endswith(".pt")), key=os.path.getmtime)
+    maps = [draw_map(h, d["path"], category)]
+    strips = [d["frames"]]
+    walkers = ["demonstrator"]
+    print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house "
+          f"({', '.join(h.types)}); oracle horizon {d['oracle']} ({horizon_bin(d['oracle'])})")
+    print(f"demonstrator: {'success' if d['success'] else 'failure'} in {len(d['actions'])} "
+          f"steps, SPL {d['spl']:.2f}")
+    rl = sorted((os.path.join(cfg.out, f) for f in os.listdir(cfg.out)
+                 if f.startswith("rl-") and f.endswith(".pt")), key=os.path.getmtime)
     ck = rl[-1] if rl else os.path.join(cfg.out, "sft.pt")
-    summary = dict(seed=cfg.seed, category=category, success=d["success"], steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
+    summary = dict(seed=cfg.seed, category=category, success=d["success"],
+                   steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
     if os.path.exists(ck):
         policy = load_checkpoint(ck, device, "")[0]
         ep = rollout(policy, [cfg.seed], [(cfg.seed, cfg.seed)], EVAL_STEPS, cfg.delta, rows=1)[0]
         frames, path = walk(cfg.seed, ep["actions"])
-        maps, walkers = maps + [draw_map(h, path, category)], walkers + [os.path.basename(ck)]
+        maps.append(draw_map(h, path, category))
+        walkers.append(os.path.basename(ck))
         strips.append(np.stack(frames))
-        print(f"policy {ck}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps, SPL {ep['spl']:.2f}")
-        summary.update(policy=ck, policy_success=bool(ep["success"]), policy_steps=int(ep["steps"]))
+        print(f"policy {ck}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps, "
+              f"SPL {ep['spl']:.2f}")
+        summary.update(policy=ck, policy_success=bool(ep["success"]),
+                       policy_steps=int(ep["steps"]))
     gap = np.full((maps[0].shape[0], 12, 3), 255, np.uint8)
     summary["map"] = os.path.join(cfg.out, f"show-{cfg.seed}-map.png")
     write_png(summary["map"], np.concatenate(sum([[m, gap] for m in maps], [])[:-1], 1))
     for name, frames in zip(walkers, strips):
-        pick = np.linspace(0, len(frames) - 1, min(16, len(frames))).round().astype(int)
-        tiles = [np.pad(frames[i].repeat(3, 0).repeat(3, 1), ((2, 2), (2, 2), (0, 0)), constant_values=255) for i in pick]
-        tiles += [np.full_like(tiles[0], 255)] * (-len(tiles) % 4)
         key = "views" if name == "demonstrator" else "policy_views"
         summary[key] = os.path.join(cfg.out, f"show-{cfg.seed}-{key.replace('_', '-')}.png")
-        write_png(summary[key], np.concatenate([np.concatenate(tiles[k:k + 4], 1) for k in range(0, len(tiles), 4)], 0))
+        write_png(summary[key], tile(frames))
     summary["curves"] = learning_curves(cfg.out)
     print(f"top-down map ({' | '.join(walkers)}): {summary['map']}")
-    print("what they saw (16 frames, left to right, top to bottom): " + ", ".join(summary[k] for k in ("views", "policy_views") if k in summary))
+    views = [summary[k] for k in ("views", "policy_views") if k in summary]
+    print("what they saw (16 frames, left to right, top to bottom): " + ", ".join(views))
     if summary["curves"]:
         print(f"learning curves: {summary['curves']}")
     return finish("show", summary)
 
 
+# ---------------------------------------------------------------- the bench
 def stage_bench(cfg, device):
     # 1. environment steps per second, rendering included, on one core (random moves, no STOP)
-    env, rng, moves = NavEnv(), np.random.default_rng(cfg.seed), np.array([FORWARD, FORWARD, LEFT, RIGHT])
+    env = NavEnv()
+    rng = np.random.default_rng(cfg.seed)
+    moves = np.array([FORWARD, FORWARD, LEFT, RIGHT])
     env.reset(TRAIN_SEEDS)
     n, t0 = 0, time.time()
     while time.time() - t0 < 5:
@@ -1895,23 +2527,31 @@ def stage_bench(cfg, device):
         if term or trunc:
             env.reset(TRAIN_SEEDS + n)
     sps = n / (time.time() - t0)
-    print(f"environment: {sps:.0f} steps/s (render + physics + geodesic, one core, {IMG_H}x{IMG_W})")
+    print(f"environment: {sps:.0f} steps/s (render + physics + geodesic, one core, "
+          f"{IMG_H}x{IMG_W})")
     # 2. per-step policy latency with and without the KV cache, batch 1, real frames
     ck = os.path.join(cfg.out, "sft.pt")
-    policy = load_checkpoint(ck, device, "")[0] if os.path.exists(ck) else Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
+    if os.path.exists(ck):
+        policy = load_checkpoint(ck, device, "")[0]
+    else:
+        policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
     policy.eval()
-    frames, turns = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=401)])[0]), (50, 100, 200, 400)
+    frames = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=401)])[0])
+    turns = (50, 100, 200, 400)
 
-    def cached_ms(delta, repeats=3):  # median of the 10 steps up to each turn count, over 3 rollouts
-        live, ms = torch.ones(1, dtype=torch.bool, device=device), np.zeros((repeats, 401))
+    def cached_ms(delta, repeats=3):  # median of the 10 steps up to each turn count, 3 rollouts
+        live = torch.ones(1, dtype=torch.bool, device=device)
+        ms = np.zeros((repeats, 401))
+        goal = torch.zeros(1, dtype=torch.long, device=device)
         for r in range(repeats):
-            cache, pruner = policy.new_cache(1, 401), Pruner(1, delta, 401, policy.P, device)
+            cache = policy.new_cache(1, 401)
+            pruner = Pruner(1, delta, 401, policy.P, device)
             for t in range(401):
                 s = time.perf_counter()
                 x = policy.encode(frames[t:t + 1])
                 keep = pruner(x, live)
-                policy.step(cache, x, torch.tensor([FORWARD if t else START], device=device), torch.tensor([t], device=device),
-                            keep, torch.zeros(1, dtype=torch.long, device=device), live)
+                prev = torch.tensor([FORWARD if t else START], device=device)
+                policy.step(cache, x, prev, torch.tensor([t], device=device), keep, goal, live)
                 ms[r, t] = 1e3 * (time.perf_counter() - s)
         return {str(k): float(np.median(ms[:, k - 9:k + 1])) for k in turns}
 
@@ -1922,13 +2562,15 @@ def stage_bench(cfg, device):
             s = time.perf_counter()
             for _ in range(3):
                 x = policy.encode(frames[:k + 1]).cpu().numpy()
-                policy([dict(feats=x, actions=np.ones(k + 1, int), keep=prune_masks([x], cfg.delta)[0], cat=0)])
+                keep = prune_masks([x], cfg.delta)[0]
+                policy([dict(feats=x, actions=np.ones(k + 1, int), keep=keep, cat=0)])
             nocache[str(k)] = 1e3 * (time.perf_counter() - s) / 3
     print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in turns))
     print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
     print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
     # 3. imitation steps per second, and the share of this machine's matmul rate they reach
-    demos = attach_features(policy, [demonstrate(TRAIN_SEEDS + k) for k in range(24)], cfg.delta)
+    demos = [demonstrate(TRAIN_SEEDS + k) for k in range(24)]
+    demos = attach_features(policy, demos, cfg.delta)
     il = imitation_rate(policy, demos, cfg)
     print(f"imitation: {il['steps_per_s']:.2f} steps/s (batches of {cfg.batch} drawn as training "
           f"draws them, {il['tokens_per_step']:.0f} tokens a step, one process, "
@@ -1936,25 +2578,31 @@ def stage_bench(cfg, device):
           f"{100 * il['matmul_share']:.0f} % of this machine's float32 matmul rate "
           f"({il['matmul_gflops']:.0f} GFLOP/s)")
     # 4. pruning: tokens kept on demonstrations, latency at 400 turns, success of the SFT checkpoint
-    pruning, n_eval = [], min(cfg.eval_episodes, 100)
-    demos = [d["feats"] for d in demos[:10]]
+    pruning = []
+    n_eval = min(cfg.eval_episodes, 100)
+    feats = [d["feats"] for d in demos[:10]]
     for delta in sorted({1.0, 0.998, cfg.delta, 0.99, 0.98, 0.95}, reverse=True):
         c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
-        kept = float(np.mean(np.concatenate([m[1:].ravel() for m in prune_masks(demos, delta)])))
+        masks = prune_masks(feats, delta)
+        kept = float(np.mean(np.concatenate([m[1:].ravel() for m in masks])))
         sr = evaluate(policy, c, f"delta {delta}")["sr"] if os.path.exists(ck) else None
-        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=cached_ms(delta)["400"], sr=sr))
-    print(f"pruning (tokens kept on 10 demonstrations; SR on {n_eval} held-out episodes"
-          f"{'' if os.path.exists(ck) else ': no SFT checkpoint, SR not measured'}):")
+        ms = cached_ms(delta)["400"]
+        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=ms, sr=sr))
+    no_sr = "" if os.path.exists(ck) else ": no SFT checkpoint, SR not measured"
+    print(f"pruning (tokens kept on 10 demonstrations; SR on {n_eval} held-out episodes{no_sr}):")
     for p in pruning:
-        print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  {p['step_ms']:6.2f} ms/step at 400 turns  "
-              f"SR {p['sr'] if p['sr'] is None else round(p['sr'], 1)}")
-    return finish("bench", dict(env_steps_per_s=round(sps), kv_step_ms=kv, nocache_step_ms=nocache, imitation=il,
-                                pruning=pruning, device=str(device), threads=torch.get_num_threads()))
+        sr = p["sr"] if p["sr"] is None else round(p["sr"], 1)
+        print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  "
+              f"{p['step_ms']:6.2f} ms/step at 400 turns  SR {sr}")
+    return finish("bench", dict(env_steps_per_s=round(sps), kv_step_ms=kv, nocache_step_ms=nocache,
+                                imitation=il, pruning=pruning, device=str(device),
+                                threads=torch.get_num_threads()))
 
 
 def matmul_gflops(device, n=1024, seconds=2.0):
     """This machine's float32 matmul rate (GFLOP/s): the ceiling a step's matmuls could reach."""
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
     a @ b
     done, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
@@ -1985,11 +2633,15 @@ def imitation_rate(policy, demos, cfg, seconds=10.0):
     length-balanced sampler, and the hand-counted FLOP rate against this machine's matmul rate."""
     policy = copy.deepcopy(policy)
     opt = torch.optim.AdamW(policy.trainable(), lr=1e-4)
-    sampler = LengthSampler([len(d["actions"]) for d in demos], cfg.sampling, np.random.default_rng(cfg.seed))
+    lengths = [len(d["actions"]) for d in demos]
+    sampler = LengthSampler(lengths, cfg.sampling, np.random.default_rng(cfg.seed))
     batches = [[demos[i] for i in sampler(cfg.batch)] for _ in range(1000)]
     for b in batches[:2]:  # warm-up
         il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
-    n, tokens, flops, t0 = 0, 0, 0.0, time.perf_counter()
+    n = 0
+    tokens = 0
+    flops = 0.0
+    t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds and n < len(batches):
         b = batches[2 + n]
         il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
@@ -2002,89 +2654,21 @@ def imitation_rate(policy, demos, cfg, seconds=10.0):
                 matmul_gflops=peak, matmul_share=flops / wall / 1e9 / peak)
 
 
-# ============================================================================ CLI
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
-def cores():
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def start_rank(device, r, n, url="env://"):
-    """Join the process group: gloo on CPU, nccl on CUDA (one GPU a rank); rank 0 alone prints."""
-    if device.type == "cuda":
-        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", r)) % torch.cuda.device_count())
-    dist.init_process_group("nccl" if device.type == "cuda" else "gloo", init_method=url, rank=r, world_size=n)
-    torch.set_num_threads(max(1, cores() // n))
-    if r:
-        sys.stdout = sys.stderr = open(os.devnull, "w")
-
-
-def _rank_main(r, n, port, device, fn, args, q):
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches a rank once, from launch, as SIGTERM
-    signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        start_rank(device, r, n, f"tcp://127.0.0.1:{port}")
-        q.put((r, True, fn(*args)))
-    except SystemExit as e:        # the code's own one-line error, or an interrupted run's notice
-        q.put((r, False, e.code if isinstance(e.code, str) else f"error: rank {r} exited with code {e.code}"))
-    except KeyboardInterrupt:
-        q.put((r, False, "\ninterrupted"))
-    except Exception as e:
-        q.put((r, False, f"error: rank {r} failed: {type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"))
-    finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
-
-
-def launch(fn, n, *args, device=torch.device("cpu")):
-    """fn(*args) on n local processes joined by torch.distributed, each with its share of the cores;
-    returns every rank's result. A rank that fails ends them all with one line (exit 1), never a
-    hang; on Ctrl-C every rank saves what it has before the run ends."""
-    import multiprocessing
-    import socket
-    with socket.socket() as s:  # a free port on localhost for the rendezvous
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    ctx = multiprocessing.get_context("spawn")
-    q, done, failed = ctx.SimpleQueue(), {}, []
-    procs = [ctx.Process(target=_rank_main, args=(r, n, port, device, fn, args, q)) for r in range(n)]
-    for p in procs:
-        p.start()
-
-    def drain():  # every rank sends one message: (rank, ok, its result or its one-line error)
-        while not q.empty():
-            r, ok, value = q.get()
-            done[r] = (ok, value)
-        return sorted((r, v) for r, (ok, v) in done.items() if not ok)
-    try:
-        while len(done) < n and not failed:
-            failed = drain()
-            dead = [r for r, p in enumerate(procs) if p.exitcode not in (None, 0) and r not in done]
-            if dead and q.empty() and not failed:  # killed without a word (out of memory, a signal)
-                failed = [(dead[0], f"error: rank {dead[0]} died (exit code {procs[dead[0]].exitcode})")]
-            time.sleep(0.02)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: pass it on, and let each rank save what it has
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.join(30)
-        failed = drain() or [(0, "\ninterrupted")]
-    for p in procs:  # after a failure the rest stop at once: checkpoints are whole or not written
-        if failed:
-            p.kill()
-        p.join()
-    if failed:
-        sys.exit(failed[0][1])
-    return [done[r][1] for r in range(n)]
+# ---------------------------------------------------------------- the CLI
+def pick_device(name):
+    if name == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda asked for, but torch sees no CUDA device")
+    use_cuda = name == "cuda" or (name == "auto" and torch.cuda.is_available())
+    return torch.device("cuda" if use_cuda else "cpu")
 
 
 def run_stage(cfg, device):
+    stages = {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}
     try:
-        return {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}[cfg.stage](cfg, device)
+        return stages[cfg.stage](cfg, device)
     except KeyboardInterrupt:  # outside a training loop (which saves its checkpoint itself)
-        sys.exit("\ninterrupted: what was finished is saved (caches and checkpoints are written whole or not at all)")
+        sys.exit("\ninterrupted: what was finished is saved (caches and checkpoints are written "
+                 "whole or not at all)")
 
 
 def main(argv=None):
@@ -2096,18 +2680,24 @@ def main(argv=None):
         os.remove(os.path.join(cfg.out, ".write-test"))
     except OSError as e:
         sys.exit(f"error: cannot write to the run folder --out {cfg.out} ({e.strerror})")
-    if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (see the stages)
+    if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (the stages)
         signal.signal(signal.SIGINT, _interrupt)
         signal.signal(signal.SIGTERM, _interrupt)
     if "WORLD_SIZE" in os.environ:  # started by torchrun, one process a rank
-        if not 1 <= int(os.environ["WORLD_SIZE"]) <= min(PPO_BATCH, cfg.batch):
-            sys.exit(f"error: {os.environ['WORLD_SIZE']} ranks; an update splits {PPO_BATCH} trajectories, so at most that many")
-        start_rank(device, int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]))
+        world_size = int(os.environ["WORLD_SIZE"])
+        if not 1 <= world_size <= min(PPO_BATCH, cfg.batch):
+            sys.exit(f"error: {world_size} ranks; an update splits {PPO_BATCH} trajectories, so "
+                     f"at most that many")
+        start_rank(device, int(os.environ["RANK"]), world_size)
         try:
             return run_stage(cfg, device)
         finally:
-            dist.destroy_process_group()
-    n = min(cfg.ranks or (torch.cuda.device_count() if device.type == "cuda" else cores()), PPO_BATCH, cfg.batch)
+            tdist.destroy_process_group()
+    if cfg.ranks:
+        n = cfg.ranks
+    else:
+        n = torch.cuda.device_count() if device.type == "cuda" else cores()
+    n = min(n, PPO_BATCH, cfg.batch)
     if cfg.stage in ("sft", "rl") and n > 1:
         return launch(run_stage, n, cfg, device, device=device)[0]
     return run_stage(cfg, device)

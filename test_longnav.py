@@ -1,12 +1,14 @@
 """Tests for longnav.py: each states a claim of the paper or of the design and checks it against an
 independent expectation (hand-built layouts, pymunk's own queries, reference estimators written
-here from their definitions in shared/REFERENCE.md), never against the function under test."""
+here from their definitions in the papers), never against the function under test."""
 import copy
+import dataclasses
 import json
 import math
 import os
 import struct
 import zlib
+from collections import deque
 
 import numpy as np
 import pymunk
@@ -709,6 +711,35 @@ def test_leave_one_out_with_dense_rewards_is_not_reinforce_plus_plus():
     assert max(np.abs(a - b).max() for a, b in zip(A, ref)) > 1e-3
 
 
+def test_the_reinforce_plus_plus_row_runs_reinforce_plus_plus(monkeypatch):
+    """--kernel constant --reward sparse trains on REINFORCE++'s advantages exactly (whitened
+    returns, no leave-one-out), from the second update on too, when the buffer holds more than the
+    new trajectories; HAPO's constant-kernel row (leave-one-out, dense) does not."""
+    rng = np.random.default_rng(0)
+
+    def rollout(policy, seeds, keys, *args, **kwargs):  # random trajectories, no simulator
+        lens = rng.integers(5, 30, len(seeds))
+        return [dict(seed=s, actions=np.ones(n, int), rewards=rng.normal(size=n),
+                     success=bool(rng.random() < 0.5), dist=rng.uniform(0, 9, n + 1))
+                for s, n in zip(seeds, lens)]
+    seen = {}
+
+    def ppo_update(policy, ref, opt, trajs, A, order, gen):
+        seen.update(trajs=trajs, A=A)
+        return []
+    monkeypatch.setattr(L, "rollout", rollout)
+    monkeypatch.setattr(L, "ppo_update", ppo_update)
+    for reward, exact in (("sparse", True), ("dense", False)):
+        cfg = L.parse_args(["--kernel", "constant", "--reward", reward, "--ranks", "1"])
+        buffer = deque(maxlen=L.BUFFER)
+        for u in (1, 2):
+            L.rl_update(None, None, None, cfg, buffer, u, np.random.default_rng(u), None)
+            assert len(buffer) == u * L.ROLLOUT_BATCH
+            ref = whiten([returns(t["rewards"], cfg.gamma) for t in seen["trajs"]])
+            gap = max(np.abs(a - b).max() for a, b in zip(seen["A"], ref))
+            assert gap < 1e-10 if exact else gap > 1e-3
+
+
 def grpo(scores, groups):
     """verl compute_grpo_outcome_advantage: (s - mean_g) / (std_g + 1e-6), unbiased std; a group of
     one has mean 0 and std 1."""
@@ -854,11 +885,18 @@ def _ppo_inputs(seed, n=64, trajs=4):
     return logits, actions, adv, weight
 
 
+def _ppo_loss(logits, actions, old, adv, ref, weight, gen=None, cov_ratio=L.COV_RATIO):
+    """The objective of one process: ppo_terms, ClipCov over the same steps, the weighted sum."""
+    pg, kl, steps = L.ppo_terms(logits, actions, old, adv, ref)
+    frozen = L.clipcov(steps, gen, cov_ratio)
+    return L.ppo_loss(pg, kl, weight, frozen), L.ppo_stats(steps, frozen)
+
+
 def test_at_theta_old_the_gradient_is_the_plain_policy_gradient():
     logits, actions, adv, weight = _ppo_inputs(0)
     logp_all = torch.log_softmax(logits, -1)
     old = logp_all.gather(1, actions[:, None])[:, 0].detach()
-    loss, _ = L.ppo_loss(logits, actions, old, adv, logp_all.detach(), weight, cov_ratio=0)
+    loss, _ = _ppo_loss(logits, actions, old, adv, logp_all.detach(), weight, cov_ratio=0)
     (g,) = torch.autograd.grad(loss, logits)
     pg = -(weight * adv * torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]).sum()   # Eq. (11)
     (g_ref,) = torch.autograd.grad(pg, logits)
@@ -869,7 +907,7 @@ def _single(ratio, a, cov_ratio=0):
     logit = torch.zeros(1, 4, requires_grad=True)
     logp = torch.log_softmax(logit, -1)[0, 1].detach()
     old = logp - math.log(ratio)
-    loss, s = L.ppo_loss(logit, torch.tensor([1]), old[None], torch.tensor([a]), torch.log_softmax(logit, -1).detach(),
+    loss, s = _ppo_loss(logit, torch.tensor([1]), old[None], torch.tensor([a]), torch.log_softmax(logit, -1).detach(),
                          torch.ones(1), cov_ratio=cov_ratio)
     (g,) = torch.autograd.grad(loss, logit)
     return loss.item(), g.abs().sum().item(), s
@@ -895,9 +933,9 @@ def test_kl_is_the_full_kl_over_the_four_actions():
     p, q = torch.softmax(logits, -1).detach().numpy(), ref.exp().numpy()
     kl = (p * np.log(p / q)).sum(1)
     old = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
-    loss, s = L.ppo_loss(logits, actions, old, adv, ref, weight, cov_ratio=0)
+    loss, s = _ppo_loss(logits, actions, old, adv, ref, weight, cov_ratio=0)
     assert s["kl"] == pytest.approx(kl.mean(), rel=1e-5)
-    no_kl, _ = L.ppo_loss(logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, cov_ratio=0)
+    no_kl, _ = _ppo_loss(logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, cov_ratio=0)
     assert (loss - no_kl).item() == pytest.approx(L.KL_BETA * (weight.numpy() * kl).sum(), rel=1e-4)
 
 
@@ -910,7 +948,7 @@ def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
     adv = torch.randn(n, generator=g) * 3
     old = logp - torch.where(torch.rand(n, generator=g) < 0.3, 0.5, 0.0)    # 30 % of steps are clipped
     weight = torch.full((n,), 1 / n)
-    loss, s = L.ppo_loss(logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, torch.Generator().manual_seed(0))
+    loss, s = _ppo_loss(logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, torch.Generator().manual_seed(0))
     per_step = torch.autograd.grad(loss, logits)[0].abs().sum(1)
     cov = (adv - adv.mean()) * (logp - logp.mean())
     ratio = torch.exp(logp - old)
@@ -985,6 +1023,32 @@ def test_tiny_rl_run(sft_run):
     assert d["value_error"] == d["value_error_by_kernel"]["distance"]
 
 
+def test_each_setting_a_cache_depends_on_changes_its_key_and_no_other_does(monkeypatch):
+    cfg = L.parse_args(TINY)
+    enc, demos = L.encoder_key(cfg), L.demos_key(cfg)
+    for name, value in (("seed", 4), ("views", 301), ("pretrain_steps", 31), ("strips", 2)):
+        assert L.encoder_key(dataclasses.replace(cfg, **{name: value})) != enc, name
+    for name, value in (("seed", 4), ("demos", 7)):
+        assert L.demos_key(dataclasses.replace(cfg, **{name: value})) != demos, name
+    for name, value in (("sft_steps", 26), ("lr", 1e-3), ("delta", 0.99), ("kernel", "constant"),
+                        ("d_model", 32), ("batch", 2), ("out", "elsewhere")):
+        other = dataclasses.replace(cfg, **{name: value})
+        assert (L.encoder_key(other), L.demos_key(other)) == (enc, demos), name
+    assert L.demos_key(dataclasses.replace(cfg, views=301, pretrain_steps=31, strips=2)) == demos
+    assert L.encoder_key(dataclasses.replace(cfg, demos=7)) == enc
+    monkeypatch.setattr(L, "CHECK_P", 0.4)                    # the demonstrator's, not the camera's
+    assert L.demos_key(cfg) != demos and L.encoder_key(cfg) == enc
+    monkeypatch.setattr(L, "FEAT", 32)                        # the encoder's
+    assert L.encoder_key(cfg) != enc
+
+    before = L.demos_key(cfg)
+
+    class Demonstrator(L.Demonstrator):                        # an edit of the demonstrator's code
+        pass
+    monkeypatch.setattr(L, "Demonstrator", Demonstrator)
+    assert L.demos_key(cfg) != before
+
+
 def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(sft_run, tmp_path, capsys):
     out, _ = sft_run
     [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
@@ -1007,8 +1071,8 @@ def _hapo_update():
     one PPO pass with SGD. Returns (advantages, gradient norm of each minibatch, parameters after)."""
     pol = _walker(5)
     ref, opt = copy.deepcopy(pol).requires_grad_(False), torch.optim.SGD(pol.trainable(), lr=0.05)
-    seeds, mine = [1_000_800 + i // 4 for i in range(16)], L.share(list(range(16)))
-    trajs = L.gather(L.rollout(pol, [seeds[i] for i in mine], [(7, i) for i in mine], 40, 0.995, record=True))
+    seeds, mine = [1_000_800 + i // 4 for i in range(16)], L.my_share(list(range(16)))
+    trajs = L.gather_ranks(L.rollout(pol, [seeds[i] for i in mine], [(7, i) for i in mine], 40, 0.995, record=True))
     A = L.hapo_advantages([t["rewards"] for t in trajs], [t["seed"] for t in trajs], 16)[0]
     stats = L.ppo_update(pol, ref, opt, trajs, A, np.random.default_rng(0).permutation(16), torch.Generator().manual_seed(0))
     return [a.tolist() for a in A], [s["grad_norm"] for s in stats], torch.cat([p.detach().ravel() for p in pol.trainable()]).numpy()
@@ -1017,12 +1081,12 @@ def _hapo_update():
 def test_shares_cover_every_item_once_and_balanced_shares_balance(monkeypatch):
     items, sizes = list(range(11)), [9, 1, 7, 3, 3, 8, 2, 5, 5, 1, 6]
     for n in (1, 2, 3, 4):
-        monkeypatch.setattr(L, "world", lambda: n)
+        monkeypatch.setattr(L, "n_ranks", lambda: n)
         cont, bal = [], []
         for r in range(n):
             monkeypatch.setattr(L, "rank", lambda: r)
-            cont.append(L.share(items))
-            bal.append(L.share(items, sizes))
+            cont.append(L.my_share(items))
+            bal.append(L.my_share(items, sizes))
         assert sum(cont, []) == items and sorted(sum(bal, [])) == items      # each item once, in rank order
         assert max(len(c) for c in cont) - min(len(c) for c in cont) <= 1
         loads = [sum(sizes[i] for i in b) for b in bal]
@@ -1045,8 +1109,8 @@ def test_two_ranks_make_the_same_update_as_one_process():
 
 def _evaluated(seeds):
     pol = _walker(2)
-    mine = L.share(seeds)
-    eps = L.gather(L.rollout(pol, mine, [(0, s) for s in mine], 60, 0.995, rows=4))
+    mine = L.my_share(seeds)
+    eps = L.gather_ranks(L.rollout(pol, mine, [(0, s) for s in mine], 60, 0.995, rows=4))
     return [(e["seed"], e["actions"].tolist(), e["success"], e["spl"]) for e in eps]
 
 
