@@ -14,9 +14,12 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
     torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft and rl use
                                                         # every core by default: --ranks)
 
-Reading guide: the paper's core first, in pipeline order, then one appendix of machinery (ranks
-and their launcher, caches and checkpoints, metrics, pictures, bench, CLI). A line implementing
-the paper's equation n says "Eq. (n)", with the equation written out above it. Where they live:
+Reading guide: the paper's core first, in pipeline order (config, world, camera, environment,
+demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, training), then one appendix
+of machinery (ranks and their launcher, caches and checkpoints, perception pretraining, metrics
+and progress lines, pictures, bench, CLI), which the core reaches through a few named helpers
+(my_share, gather_ranks, sync_grads, the caches, Progress, log_metrics, the reports). A line
+implementing the paper's equation n says "Eq. (n)", the equation written out above it:
     (1) a_t ~ pi(. | s_t)          rollout           (2) multi-turn history     Policy.step, KVCache
     (3) A = G - V, G               hapo_advantages, discounted_returns
     (4) leave-one-out kernel V     hapo_advantages   (9) the Gaussian kernel    hapo_advantages
