@@ -1967,12 +1967,17 @@ WORLD_CONSTANTS = ("ACTIONS", "STEP_M", "TURN_DEG", "AGENT_R", "CAM_H", "HFOV_DE
                    "_BOTH")
 
 
+@lru_cache(maxsize=None)
+def _source(obj):  # inspect parses the whole file to find a class: once per object is enough
+    return inspect.getsource(obj)
+
+
 def cache_key(code, constants, *settings):
     """A short hash of the source of `code`, the values of the module constants named in
     `constants` and of settings."""
     h = hashlib.sha1(repr(settings).encode())
     for obj in code:
-        h.update(inspect.getsource(obj).encode())
+        h.update(_source(obj).encode())
     for name in constants:
         value = globals()[name]
         h.update(name.encode())
