@@ -1596,8 +1596,8 @@ def stage_sft(cfg, device):
 def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
     """One HAPO update: roll out ROLLOUT_BATCH new trajectories (group_size rollouts of each
     training episode), add them to the buffer, their advantages against the whole buffer (Eq. 3,
-    4, 9), a PPO pass over them (Eq. 11). Returns the new trajectories, the PPO statistics and the
-    rollout's seconds."""
+    4, 9), a PPO pass over them (Eq. 11). Returns the new trajectories, their estimate (A, G, V),
+    the PPO statistics and the rollout's seconds."""
     t0 = time.time()
     ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // cfg.group_size)
     seeds = [int(s) for s in np.repeat(ep, cfg.group_size)][:ROLLOUT_BATCH]
@@ -1613,11 +1613,11 @@ def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
             tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
         buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
     rewards, groups, dists = zip(*buffer)
-    A = hapo_advantages(rewards, groups, len(trajs), dists=dists, **estimator(cfg))[0]
+    est = hapo_advantages(rewards, groups, len(trajs), dists=dists, **estimator(cfg))
     stats = []
     for _ in range(cfg.ppo_epochs):
-        stats += ppo_update(policy, ref, opt, trajs, A, rng.permutation(len(trajs)), gen)
-    return trajs, stats, seconds
+        stats += ppo_update(policy, ref, opt, trajs, est[0], rng.permutation(len(trajs)), gen)
+    return trajs, est, stats, seconds
 
 
 def stage_rl(cfg, device):
@@ -1645,8 +1645,8 @@ def stage_rl(cfg, device):
     try:
         for u in range(1, updates + 1):
             t_u = time.time()
-            trajs, stats, t_rollout = rl_update(policy, ref, opt, cfg, buffer, u, rng, gen)
-            rec = meter.record(u, buffer, trajs, stats, time.time() - t_u, t_rollout)
+            trajs, est, stats, t_rollout = rl_update(policy, ref, opt, cfg, buffer, u, rng, gen)
+            rec = meter.record(u, buffer, trajs, est, stats, time.time() - t_u, t_rollout)
             log_metrics(metrics, rec)
             progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"],
                             ent=rec["entropy"])
@@ -2216,14 +2216,16 @@ class RLMeter:
         self.ve = {k: {b: [0.0, 0] for b in ("all", "t<200", "t>=200")} for k in KERNELS}
         self.corr = []
 
-    def record(self, u, buffer, trajs, stats, seconds, t_rollout):
-        """The update's metrics record; adds its value errors to the run's sums."""
+    def record(self, u, buffer, trajs, trained, stats, seconds, t_rollout):
+        """The update's metrics record; adds its value errors to the run's sums. trained: the
+        training kernel's (A, G, V) from rl_update, reused rather than computed again."""
         cfg = self.cfg
         rewards, groups, dists = zip(*buffer)
-        est = {}
+        est = {cfg.kernel: trained}
         for k in KERNELS:
-            kw = estimator(cfg) if k == cfg.kernel else dict(estimator(cfg), kernel=k, loo=True)
-            est[k] = hapo_advantages(rewards, groups, len(trajs), dists=dists, **kw)
+            if k != cfg.kernel:
+                kw = dict(estimator(cfg), kernel=k, loo=True)
+                est[k] = hapo_advantages(rewards, groups, len(trajs), dists=dists, **kw)
         ve_u = {k: value_error(*est[k][1:]) for k in KERNELS}
         ve_mean = {k: {b: float(e.mean()) if len(e) else None for b, e in v.items()}
                    for k, v in ve_u.items()}
@@ -2612,6 +2614,8 @@ def matmul_gflops(device, n=1024, seconds=2.0):
     a = torch.randn(n, n, device=device)
     b = torch.randn(n, n, device=device)
     a @ b
+    if device.type == "cuda":  # the warm-up done before the clock starts
+        torch.cuda.synchronize()
     done, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         a @ b
