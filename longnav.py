@@ -58,7 +58,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 # ============================================================================ config
-STAGES = ("show", "bench", "sft", "rl")
+STAGES = ("show", "bench", "sft", "rl", "eval", "table")
 KERNELS = ("constant", "trajectory", "timestep", "distance")
 GAUSSIAN = ("timestep", "distance")  # the kernels --sigma shapes (Eq. 9)
 
@@ -104,6 +104,11 @@ class Config:
     ppo_epochs: int = _opt(1, "passes over each batch of 16 new trajectories", lo=1)
     eval_every: int = _opt(0, "RL updates between held-out evaluations (0: only before and after)",
                            lo=0)
+    eval_seeds: int = _opt(3, "eval, table: evaluation sampling seeds 0..N-1 per checkpoint", lo=1)
+    train_seeds: int = _opt(3, "table: RL runs per row, training seeds 0..K-1, one SFT start",
+                            lo=1)
+    checkpoint: str = _opt("", "eval: the checkpoint (default: the newest RL one in --out, else "
+                               "sft.pt)")
     ranks: int = _opt(0, "processes for sft and rl (torch.distributed data parallel): 0 = one per "
                          "core, at most 4 (one per GPU on CUDA); 1 = a single process", lo=0, hi=4)
     # model (defaults sized for a CPU)
@@ -1247,13 +1252,18 @@ def summarize(episodes):
     return out
 
 
-def evaluate(policy, cfg, label):
-    """The held-out table, each rank rolling out its share of the episodes (sampling keyed by the
-    run seed and the episode seed: the same table for any number of ranks)."""
+def held_out(policy, cfg, label):
+    """The held-out episodes, each rank rolling out its share (sampling keyed by the run seed and
+    the episode seed: the same episodes for any number of ranks), all of them on every rank."""
     seeds = my_share(list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)))
     keys = [(cfg.seed, s) for s in seeds]
     episodes = rollout(policy, seeds, keys, EVAL_STEPS, cfg.delta, rows=32, label=f"eval {label}")
-    return summarize(gather_ranks(episodes))
+    return gather_ranks(episodes)
+
+
+def evaluate(policy, cfg, label):
+    """The held-out table."""
+    return summarize(held_out(policy, cfg, label))
 
 
 # ============================================================================ imitation
@@ -1550,6 +1560,14 @@ def ppo_update(policy, ref, opt, trajs, A, order, gen):
 
 
 # ============================================================================ training
+def fresh_policy(cfg, device, encoder):
+    """The untrained policy of a run, on the frozen encoder: the "No Training" row."""
+    torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same policy
+    policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
+    policy.encoder.load_state_dict(encoder.state_dict())
+    return policy
+
+
 def stage_sft(cfg, device):
     """Section IV-C's first stage: the frozen encoder (pretrained, or from its cache), then
     length-balanced imitation of the demonstrations (Eq. 10), evaluated before and after on
@@ -1557,9 +1575,7 @@ def stage_sft(cfg, device):
     t0 = time.time()
     demos = make_demos(cfg)
     encoder, pretrained = pretrain_encoder(cfg, device)
-    torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same policy
-    policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
-    policy.encoder.load_state_dict(encoder.state_dict())
+    policy = fresh_policy(cfg, device, encoder)
     broadcast_weights(policy)                          # every rank starts from rank 0's weights
     demos = attach_features(policy, demos, cfg.delta)
     describe(policy, demos, cfg.delta)
@@ -2066,16 +2082,17 @@ def save_atomic(path, write):
     os.replace(tmp, path)
 
 
-def digest(module):
-    """A fingerprint of a module's weights: the frozen encoder must be the one the policy learned
-    on."""
-    data = b"".join(t.cpu().numpy().tobytes() for t in module.state_dict().values())
+def digest(state):
+    """A fingerprint of weights (a state dict): the frozen encoder must be the one the policy
+    learned on, an evaluation record the checkpoint's it was made of."""
+    data = b"".join(t.cpu().numpy().tobytes() for t in state.values())
     return hashlib.sha1(data).hexdigest()[:16]
 
 
 def save_checkpoint(path, policy, opt, cfg, **extra):
-    state = dict(model=policy.state_dict(), dims=policy.dims, encoder=digest(policy.encoder),
-                 optimizer=opt.state_dict(), config=dataclasses.asdict(cfg), **extra)
+    state = dict(model=policy.state_dict(), dims=policy.dims,
+                 encoder=digest(policy.encoder.state_dict()), optimizer=opt.state_dict(),
+                 config=dataclasses.asdict(cfg), **extra)
     save_atomic(path, lambda f: torch.save(state, f))
 
 
@@ -2090,9 +2107,10 @@ def load_checkpoint(path, device, make_with):
     except Exception as e:
         sys.exit(f"error: {path} is not a readable longnav checkpoint ({type(e).__name__}: "
                  f"{str(e)[:120]}); delete it and run: {make_with}")
-    if ck.get("encoder") != digest(policy.encoder):
+    fingerprint = digest(policy.encoder.state_dict())
+    if ck.get("encoder") != fingerprint:
         sys.exit(f"error: the vision encoder in {path} is not the one its policy learned on "
-                 f"(fingerprint {digest(policy.encoder)}, recorded {ck.get('encoder')}); make it "
+                 f"(fingerprint {fingerprint}, recorded {ck.get('encoder')}); make it "
                  f"anew with: {make_with}")
     return policy, ck
 
@@ -2258,6 +2276,8 @@ def run_name(cfg):
         name += f"-s{cfg.sigma:g}"
     if cfg.reward == "sparse":
         name += "-sparse"
+    if cfg.seed:  # runs of other training seeds beside seed 0's
+        name += f"-seed{cfg.seed}"
     return name
 
 
@@ -2290,6 +2310,194 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
                              value_error_by_kernel=by_kernel, return_correlation=corr_G,
                              episodes=u * ROLLOUT_BATCH, evals=evals,
                              seconds=round(time.time() - t0, 1)), metrics)
+
+
+# ---------------------------------------------------------------- evaluation seeds and the table
+# One evaluation's SR moves by about 3 points with its sampling seed alone, and one RL run by more
+# with its training seed: a checkpoint is scored over evaluation seeds 0..N-1, and each RL row of
+# the paper's table is trained over several training seeds, all from the one SFT checkpoint.
+TABLE_RUNS = (("timestep", "dense"), ("constant", "dense"),     # the two the headline compares,
+              ("constant", "sparse"), ("trajectory", "dense"),  # then REINFORCE++, per-trajectory
+              ("distance", "dense"))                            # and the distance feature
+RUN_OPTIONS = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every", "checkpoint",
+               "eval_seeds", "train_seeds")  # how a run runs, not what it trains
+
+
+def spread(summaries):
+    """The mean and the standard deviation (n - 1; 0 for one) of summarize's figures, field by
+    field."""
+    def over(ms, f):
+        return {k: over([m[k] for m in ms], f) if isinstance(ms[0][k], dict)
+                else f([m[k] for m in ms]) for k in ms[0]}
+
+    def std(x):
+        return float(np.std(x, ddof=1)) if len(x) > 1 else 0.0
+    return over(summaries, lambda x: float(np.mean(x))), over(summaries, std)
+
+
+def evaluated(policy, stem, cfg):
+    """policy's held-out table under evaluation seeds 0..eval_seeds-1: each seed's summary, their
+    mean and spread, and each episode's success and SPL (for paired comparisons). Recorded in
+    stem.eval.json; a record of these weights, episodes and seeds is read back, not redone."""
+    path = stem + ".eval.json"
+    sign = dict(weights=digest(policy.state_dict()), episodes=cfg.eval_episodes,
+                eval_seeds=list(range(cfg.eval_seeds)), delta=cfg.delta)
+    with contextlib.suppress(OSError, ValueError):
+        with open(path) as f:
+            rec = json.load(f)
+        if {k: rec.get(k) for k in sign} == sign:
+            print(f"evaluation of {os.path.basename(stem)} read from {path}")
+            return rec
+    seeds = []
+    per_episode = []
+    for k in sign["eval_seeds"]:
+        eps = held_out(policy, dataclasses.replace(cfg, seed=k), f"{os.path.basename(stem)} {k}")
+        seeds.append(summarize(eps))
+        per_episode.append(dict(success=[bool(e["success"]) for e in eps],
+                                spl=[float(e["spl"]) for e in eps]))
+    mean, std = spread(seeds)
+    rec = dict(sign, checkpoint=stem, seeds=seeds, mean=mean, std=std, per_episode=per_episode,
+               oracle=[int(e["oracle"]) for e in eps])
+    save_atomic(path, lambda f: f.write(json.dumps(rec).encode()))
+    return rec
+
+
+def newest_checkpoint(out):
+    """The newest RL checkpoint in the run folder, else its sft.pt."""
+    rl = sorted((os.path.join(out, f) for f in os.listdir(out)
+                 if f.startswith("rl-") and f.endswith(".pt")), key=os.path.getmtime)
+    return rl[-1] if rl else os.path.join(out, "sft.pt")
+
+
+def stage_eval(cfg, device):
+    """A checkpoint's held-out table over evaluation seeds 0..N-1, their mean and spread."""
+    path = cfg.checkpoint or newest_checkpoint(cfg.out)
+    policy = load_checkpoint(path, device, f"python longnav.py --stage sft --out {cfg.out}")[0]
+    rec = evaluated(policy, path[:-3] if path.endswith(".pt") else path, cfg)
+    table([(f"eval seed {k}", m) for k, m in zip(rec["eval_seeds"], rec["seeds"])]
+          + [("mean", rec["mean"])])
+    std = rec["std"]
+    print(f"spread over the seeds (standard deviation): SR {std['sr']:.1f}, SPL {std['spl']:.1f}; "
+          + ", ".join(f"{b} {std['bins'][b]['sr']:.1f}" for b in BINS))
+    return finish("eval", dict(checkpoint=path, eval_seeds=rec["eval_seeds"], seeds=rec["seeds"],
+                               mean=rec["mean"], std=rec["std"]))
+
+
+def trained(path, cfg):
+    """Does path hold the whole run cfg asks for (every update, the same training options)?"""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # absent, torn or foreign: train it
+        return False
+    mine = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_OPTIONS}
+    theirs = {k: ck.get("config", {}).get(k) for k in mine}
+    return ck.get("update") == cfg.episodes // ROLLOUT_BATCH and mine == theirs
+
+
+def run_seconds(stem):
+    """The wall time of the RL run whose metrics are stem.jsonl (its summary line), else None."""
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        with open(stem + ".jsonl") as f:
+            last = json.loads(f.readlines()[-1])
+        return last.get("seconds") if last.get("stage") == "rl" else None
+    return None
+
+
+def paired_difference(a, b, rng, n=2000):
+    """The mean of a - b and a bootstrap 95 % interval. a, b: (training seeds, evaluation seeds,
+    episodes) of two rows, paired: the same training seed (the same training episodes), sampling
+    seed and episode. Each resample draws training seeds, then evaluation seeds, then episodes,
+    alike for both rows."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    K, S, E = d.shape
+    k = rng.integers(K, size=(n, K, 1, 1))
+    s = rng.integers(S, size=(n, 1, S, 1))
+    e = rng.integers(E, size=(n, 1, 1, E))
+    boots = d[k, s, e].mean((1, 2, 3))
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return float(d.mean()), float(lo), float(hi)
+
+
+def table_markdown(rows, paired, cfg):
+    """The paper's multi-turn table as Markdown: per row mean +- standard deviation over its
+    training seeds (of each run's mean over the evaluation seeds), then the paired differences."""
+    def cell(m, s, key):
+        return f"{m[key]:.1f} ± {s[key]:.1f}"
+    lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}), "
+             f"evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± standard deviation "
+             f"over the training seeds (one checkpoint: over the evaluation seeds).", "",
+             "| row | runs | SR | SPL | <50 SR / SPL | 50-200 SR / SPL | >200 SR / SPL | "
+             "train min |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for label, r in rows.items():
+        m, s = r["mean"], r["std"]
+        bins = [f"{cell(m['bins'][b], s['bins'][b], 'sr')} / "
+                f"{cell(m['bins'][b], s['bins'][b], 'spl')}" for b in BINS]
+        minutes = f"{np.mean(r['seconds']) / 60:.1f}" if r["seconds"] else "-"
+        lines.append(f"| {label} | {r['runs']} | {cell(m, s, 'sr')} | {cell(m, s, 'spl')} | "
+                     + " | ".join(bins) + f" | {minutes} |")
+    lines += ["", "Paired differences (points; bootstrap 95 % interval over training seeds, "
+              "evaluation seeds and episodes):", "",
+              "| comparison | paired runs | SR | SPL | SR >200 |",
+              "| --- | --- | --- | --- | --- |"]
+    for name, p in paired.items():
+        cells = [f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]"
+                 for k in ("sr", "spl", "sr>200")]
+        lines.append(f"| {name} | {p['runs']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def stage_table(cfg, device):
+    """The paper's multi-turn Table III from the run folder's sft.pt: No Training, SFT, and each
+    RL row trained over training seeds 0..train_seeds-1, every checkpoint scored over evaluation
+    seeds 0..eval_seeds-1. Resumable: a run whose checkpoint and evaluation exist is not redone
+    (a run cut off midway is trained anew), so the table builds over several invocations."""
+    t0 = time.time()
+    sft_path = os.path.join(cfg.out, "sft.pt")
+    sft, ck = load_checkpoint(sft_path, device, f"python longnav.py --stage sft --out {cfg.out}")
+    untrained = fresh_policy(Config(**ck["config"]), device, sft.encoder)
+    records = {"No Training": [evaluated(untrained, os.path.join(cfg.out, "untrained"), cfg)],
+               "SFT": [evaluated(sft, sft_path[:-3], cfg)]}
+    seconds = {}  # each RL row's runs' wall times, from their metrics files
+    head, rest = TABLE_RUNS[:2], TABLE_RUNS[2:]  # the headline's rows get their seeds first
+    runs = [(r, k) for group in (head, rest) for k in range(cfg.train_seeds) for r in group]
+    for i, ((kernel, reward), k) in enumerate(runs):
+        c = dataclasses.replace(cfg, stage="rl", seed=k, kernel=kernel, reward=reward)
+        stem = os.path.join(cfg.out, run_name(c))
+        print(f"[table] run {i + 1}/{len(runs)}: {row_label(c)}, training seed {k}", flush=True)
+        if not trained(stem + ".pt", c):
+            stage_rl(c, device)
+        seconds.setdefault(row_label(c), []).append(run_seconds(stem))
+        policy = load_checkpoint(stem + ".pt", device, "")[0]
+        records.setdefault(row_label(c), []).append(evaluated(policy, stem, cfg))
+    rows = {}
+    for label, recs in records.items():
+        mean, std = spread([r["mean"] for r in recs]) if len(recs) > 1 else (recs[0]["mean"],
+                                                                              recs[0]["std"])
+        known = [x for x in seconds.get(label, []) if x is not None]
+        rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=known)
+    paired = {}
+    rng = np.random.default_rng(cfg.seed)
+    base = "HAPO (sigma=inf)", "HAPO (per-traj)"
+    ours = row_label(dataclasses.replace(cfg, kernel="timestep", reward="dense"))
+    for other in base:
+        n = min(len(records.get(ours, [])), len(records.get(other, [])))
+        if n == 0:
+            continue
+        far = np.array(records[ours][0]["oracle"]) > 200
+        p = dict(runs=n)
+        for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
+                                 ("sr>200", "success", far)):
+            a, b = ([[ep[column] for ep in r["per_episode"]] for r in records[row][:n]]
+                    for row in (ours, other))
+            diff = paired_difference(np.array(a)[..., pick], np.array(b)[..., pick], rng)
+            p[key] = [100 * x for x in diff]
+        paired[f"{ours} - {other}"] = p
+    md = table_markdown(rows, paired, cfg)
+    path = os.path.join(cfg.out, "table.md")
+    save_atomic(path, lambda f: f.write(md.encode()))
+    print("\n" + md + f"table: {path}")
+    return finish("table", dict(rows=rows, paired=paired, table=path,
+                                seconds=round(time.time() - t0, 1)))
 
 
 # ---------------------------------------------------------------- pictures
@@ -2491,9 +2699,7 @@ def stage_show(cfg, device):
           f"({', '.join(h.types)}); oracle horizon {d['oracle']} ({horizon_bin(d['oracle'])})")
     print(f"demonstrator: {'success' if d['success'] else 'failure'} in {len(d['actions'])} "
           f"steps, SPL {d['spl']:.2f}")
-    rl = sorted((os.path.join(cfg.out, f) for f in os.listdir(cfg.out)
-                 if f.startswith("rl-") and f.endswith(".pt")), key=os.path.getmtime)
-    ck = rl[-1] if rl else os.path.join(cfg.out, "sft.pt")
+    ck = newest_checkpoint(cfg.out)
     summary = dict(seed=cfg.seed, category=category, success=d["success"],
                    steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
     if os.path.exists(ck):
@@ -2675,7 +2881,8 @@ def pick_device(name):
 
 
 def run_stage(cfg, device):
-    stages = {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl}
+    stages = {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl,
+              "eval": stage_eval, "table": stage_table}
     try:
         return stages[cfg.stage](cfg, device)
     except KeyboardInterrupt:  # outside a training loop (which saves its checkpoint itself)
@@ -2710,7 +2917,7 @@ def main(argv=None):
     else:
         n = torch.cuda.device_count() if device.type == "cuda" else cores()
     n = min(n, PPO_BATCH, cfg.batch)
-    if cfg.stage in ("sft", "rl") and n > 1:
+    if cfg.stage in ("sft", "rl", "eval", "table") and n > 1:
         return launch(run_stage, n, cfg, device, device=device)[0]
     return run_stage(cfg, device)
 

@@ -6,7 +6,11 @@ import dataclasses
 import json
 import math
 import os
+import signal
+import socket
 import struct
+import subprocess
+import sys
 import zlib
 from collections import deque
 
@@ -497,6 +501,7 @@ def _walker(seed=0, stop=-3.0):
 def _onepass_logp(pol, eps):
     with torch.no_grad():
         logits, is_act, _ = pol(eps)
+    logits, is_act = logits.cpu(), is_act.cpu()
     acts = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
     return torch.log_softmax(logits[is_act], -1).gather(1, acts[:, None])[:, 0]
 
@@ -525,6 +530,36 @@ def test_the_padded_pass_for_gpus_gives_the_per_episode_logits():
         (a, ia, sa), (b, ib, sb) = pol(eps, padded=False), pol(eps, padded=True)
     assert torch.equal(ia, ib)
     assert (a[ia] - b[ib]).abs().max() < 1e-5 and (sa[ia] - sb[ib]).abs().max() < 1e-5
+
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+@needs_cuda
+def test_on_cuda_the_default_padded_pass_gives_the_cpu_per_episode_logits():
+    """What a GPU run trains on: the default forward on CUDA (one padded pass) reads the logits the
+    CPU's per-episode passes read, on a ragged batch of recorded episodes at the default delta."""
+    pol = _walker(4)
+    eps = L.rollout(pol, [1_000_520 + i for i in range(5)], range(5), 35, 0.995, rows=5,
+                    record=True)
+    assert len({len(e["actions"]) for e in eps}) >= 3
+    with torch.no_grad():
+        a, ia, sa = pol(eps, padded=False)
+        b, ib, sb = copy.deepcopy(pol).cuda()(eps)
+    ib = ib.cpu()
+    assert torch.equal(ia, ib)
+    assert (a[ia] - b.cpu()[ib]).abs().max() < 1e-4
+    assert (sa[ia] - sb.cpu()[ib]).abs().max() < 1e-4
+
+
+@needs_cuda
+def test_a_cuda_rollout_records_the_log_probs_of_its_own_forward_pass():
+    pol = _walker().cuda()
+    eps = L.rollout(pol, [1_000_500 + i for i in range(6)], range(6), 40, 0.995, rows=3,
+                    record=True)
+    assert len({len(e["actions"]) for e in eps}) >= 2
+    rec = torch.as_tensor(np.concatenate([e["logp"] for e in eps])).float()
+    assert (_onepass_logp(pol, eps) - rec).abs().max() < 1e-4
 
 
 def test_recorded_features_are_the_encoders_features_of_the_replayed_frames():
@@ -927,6 +962,46 @@ def test_dual_clip_caps_the_loss_of_negative_advantages():
     assert _single(10.0, 0.5)[0] == pytest.approx(-1.28 * 0.5, abs=1e-6)      # positive A: ordinary clip
 
 
+def _one_step_grad(ratio, a):
+    """The gradient of -A rho at one step (the unclipped surrogate), by autograd: the reference."""
+    logit = torch.zeros(1, 4, requires_grad=True)
+    logp = torch.log_softmax(logit, -1)[0, 1]
+    old = logp.detach() - math.log(ratio)
+    (g,) = torch.autograd.grad(-a * torch.exp(logp - old), logit)
+    return g.abs().sum().item()
+
+
+def test_the_dual_clip_and_clipcov_together():
+    """Where the clips meet. The lower clip binds only A < 0, so A > 0 with rho < 0.8 keeps the full
+    gradient of -A rho; the upper clip binds only A > 0, so for A < 0 and 1.28 < rho < 3 the loss is
+    -A rho with its gradient, and past rho = 3 the dual clip makes it the constant -3 A. ClipCov's
+    candidates are the steps the PPO clip did not clip (as verl decides), which a dual-capped step is
+    not: it can be chosen, and choosing it changes no gradient (it has none), so the two never act
+    on the same step's gradient."""
+    for ratio, a in ((0.6, 1.0), (0.75, 2.0), (1.5, -1.0), (2.9, -0.5)):
+        loss, grad, _ = _single(ratio, a)
+        assert loss == pytest.approx(-a * ratio, abs=1e-6)
+        assert grad == pytest.approx(_one_step_grad(ratio, a), rel=1e-5) and grad > 0
+    # two steps: 0 dual-capped (A < 0, rho 5), 1 clipped by the upper bound (A > 0, rho 1.5); both
+    # have covariance 2 (in ClipCov's (1, 5)), so step 0 is the one candidate
+    logits = torch.log(torch.tensor([[0.1, 0.3, 0.3, 0.3], [0.7, 0.1, 0.1, 0.1]]))
+    logits.requires_grad_(True)
+    actions = torch.tensor([0, 0])
+    logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
+    old = logp - torch.log(torch.tensor([5.0, 1.5]))
+    adv = torch.tensor([-2.0, 2.0])
+    ref = torch.log_softmax(logits, -1).detach()
+    pg, kl, steps = L.ppo_terms(logits, actions, old, adv, ref)
+    assert steps[:, 2].tolist() == [0.0, 1.0]                       # step 0 is not PPO-clipped
+    frozen = L.clipcov(steps, torch.Generator().manual_seed(0), ratio=0.5)
+    assert frozen.tolist() == [True, False]                        # ... so ClipCov may choose it
+    weight = torch.full((2,), 0.5)
+    grads = [torch.autograd.grad(L.ppo_loss(pg, kl, weight, f), logits, retain_graph=True)[0]
+             for f in (frozen, torch.zeros(2, dtype=torch.bool))]
+    assert pg[0].item() == pytest.approx(6.0)                      # -3 A: the dual cap
+    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=0)  # freezing it changes nothing
+
+
 def test_kl_is_the_full_kl_over_the_four_actions():
     logits, actions, adv, weight = _ppo_inputs(1)
     ref = torch.log_softmax(torch.randn(64, 4, generator=torch.Generator().manual_seed(5)), -1)
@@ -986,6 +1061,29 @@ def test_tiny_sft_run_lowers_the_loss_and_writes_a_loadable_checkpoint(sft_run):
     assert {k: v for k, v in again.items() if k != "seconds"} == {k: v for k, v in summary.items() if k != "seconds"}
 
 
+def _copy_caches(src, dst, names=("demos-", "encoder-")):
+    """The run folder's demonstrations and encoder (and whatever else names) into another one."""
+    for f in os.listdir(src):
+        if f.startswith(names):
+            with open(os.path.join(src, f), "rb") as a, open(os.path.join(dst, f), "wb") as b:
+                b.write(a.read())
+
+
+def _sft_record(out):
+    """A run folder's imitation losses and its sft.pt weights."""
+    with open(os.path.join(out, "sft.jsonl")) as f:
+        losses = [r["loss"] for r in map(json.loads, f) if "step" in r]
+    return losses, torch.load(os.path.join(out, "sft.pt"), weights_only=True)["model"]
+
+
+def _assert_same_sft(out, reference):
+    (losses, weights), (ref_losses, ref_weights) = _sft_record(out), _sft_record(reference)
+    np.testing.assert_allclose(losses, ref_losses, rtol=0, atol=1e-5)
+    assert weights.keys() == ref_weights.keys()
+    for k in weights:
+        torch.testing.assert_close(weights[k], ref_weights[k], rtol=0, atol=1e-5)
+
+
 def _encoder_weights(path, prefix="encoder."):
     state = torch.load(path, weights_only=True)
     state = state.get("model", state.get("encoder"))
@@ -1017,7 +1115,9 @@ def test_tiny_rl_run(sft_run):
     ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
     policy = L.Policy()
     policy.load_state_dict(ck["model"])
-    assert not torch.equal(policy.proj[0].weight, L.Policy().proj[0].weight)   # ... while the rest learned
+    start = L.fresh_policy(L.parse_args(TINY), torch.device("cpu"), policy.encoder)  # as stage_sft
+    for name, w in start.state_dict().items():                        # ... while the rest learned
+        assert torch.equal(w, ck["model"][name]) == name.startswith("encoder."), name
     d = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "1", "--kernel", "distance", "--ranks", "1"])
     assert d["row"] == "HAPO (distance, 30)" and d["sigma"] == 30 and os.path.exists(os.path.join(out, "rl-distance-s30.pt"))
     assert d["value_error"] == d["value_error_by_kernel"]["distance"]
@@ -1132,14 +1232,187 @@ def _failing_rl(out):
 
 
 def test_a_failing_rank_ends_the_run_with_one_line_and_keeps_the_checkpoint(sft_run, tmp_path):
+    """The other ranks are stopped at once, not asked to save: the RL checkpoint of an earlier run
+    is neither overwritten by a half-trained policy nor torn."""
     out, _ = sft_run
-    sft = open(os.path.join(out, "sft.pt"), "rb").read()
-    (tmp_path / "sft.pt").write_bytes(sft)
+    _copy_caches(out, tmp_path, ("sft.pt",))
+    earlier = (tmp_path / "sft.pt").read_bytes()      # stands for an earlier run's rl checkpoint
+    (tmp_path / "rl-timestep-s30.pt").write_bytes(earlier)
     with pytest.raises(SystemExit) as e:
         L.launch(_failing_rl, 2, str(tmp_path))
     assert e.value.code == "error: rank 1 failed: RuntimeError: second line"
-    assert (tmp_path / "sft.pt").read_bytes() == sft                        # the last good checkpoint survives
+    assert (tmp_path / "rl-timestep-s30.pt").read_bytes() == earlier
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+MANY_RANKS = TINY[:-2]  # TINY without its --ranks 1
+
+
+def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path):
+    """Started as torchrun starts it (WORLD_SIZE, RANK, MASTER_ADDR, MASTER_PORT; gloo on
+    localhost), two processes make the imitation losses and weights of one (to 1e-5), and write
+    one demonstration cache; more ranks than an update can split is one line."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("encoder-",))        # the demonstrations are made here
+    port = str(_free_port())
+    argv = [sys.executable, L.__file__, "--stage", "sft", "--out", str(tmp_path)] + MANY_RANKS
+
+    def env(rank, world):
+        return dict(os.environ, WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank),
+                    MASTER_ADDR="127.0.0.1", MASTER_PORT=port)
+    procs = [subprocess.Popen(argv, env=env(r, 2), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for r in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    _assert_same_sft(str(tmp_path), out)
+    assert len([f for f in os.listdir(tmp_path) if f.startswith("demos-")]) == 1
+    assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
+    five = subprocess.run(argv, env=env(0, 5), capture_output=True, text=True, timeout=120)
+    assert five.returncode == 1
+    assert five.stderr.strip().splitlines() == [five.stderr.strip()]
+    assert five.stderr.startswith("error: 5 ranks")
+
+
+def test_two_launched_ranks_train_what_one_process_trains(sft_run, tmp_path):
+    """--ranks 2 (the launcher): the same imitation losses and weights as --ranks 1, to 1e-5."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path)
+    L.main(["--stage", "sft", "--out", str(tmp_path)] + MANY_RANKS + ["--ranks", "2"])
+    _assert_same_sft(str(tmp_path), out)
+
+
+@pytest.mark.parametrize("stage, ranks", [("sft", 1), ("sft", 2), ("rl", 1), ("rl", 2)])
+def test_ctrl_c_saves_a_loadable_checkpoint(sft_run, tmp_path, stage, ranks):
+    """SIGINT after the first progress line of training: the run ends within a minute with one
+    notice, leaving a whole checkpoint of the steps done and no temporary file."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("demos-", "encoder-", "sft.pt"))
+    long = ["--sft-steps", "100000"] if stage == "sft" else ["--episodes", "160000"]
+    argv = [sys.executable, "-u", L.__file__, "--stage", stage, "--out", str(tmp_path)]
+    argv += MANY_RANKS + long + ["--eval-episodes", "1", "--ranks", str(ranks)]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:                              # the first line of training's progress
+        if line.startswith(f"[{stage}] "):
+            break
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    unit = "step" if stage == "sft" else "update"
+    assert p.returncode == 1 and f"interrupted at {unit} " in err, err
+    k = int(err.split(f"interrupted at {unit} ")[1].split(":")[0])
+    name = "sft.pt" if stage == "sft" else "rl-timestep-s30.pt"
+    _, ck = L.load_checkpoint(str(tmp_path / name), torch.device("cpu"), "")
+    assert ck[unit] == k >= 1
+    assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
+
+
+def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsys):
+    """--stage eval: each evaluation seed's table (seed 3's is the SFT stage's own, which ran with
+    --seed 3), their mean and spread, and one JSON line."""
+    out, sft = sft_run
+    L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", os.path.join(out, "sft.pt"),
+            "--eval-seeds", "4", "--eval-episodes", "4", "--ranks", "1"])
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["stage"] == "eval" and line["eval_seeds"] == [0, 1, 2, 3]
+    assert line["seeds"][3] == sft["trained"]
+    sr = [m["sr"] for m in line["seeds"]]
+    assert line["mean"]["sr"] == pytest.approx(np.mean(sr))
+    assert line["std"]["sr"] == pytest.approx(np.std(sr, ddof=1))
+    far = [m["bins"][">200"]["spl"] for m in line["seeds"]]
+    assert line["mean"]["bins"][">200"]["spl"] == pytest.approx(np.mean(far))
+
+
+def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path):
+    """--eval-every 1 over two updates: the held-out table after update 1 is the final table of a
+    run of one update (the first update is the same in both)."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("sft.pt",))
+    rl = ["--stage", "rl", "--out", str(tmp_path), "--eval-episodes", "3", "--ranks", "1"]
+    two = L.main(rl + ["--episodes", "32", "--eval-every", "1"])
+    with open(tmp_path / "rl-timestep-s30.jsonl") as f:
+        assert [r["eval"] for r in map(json.loads, f) if "eval" in r] == two["evals"]
+    one = L.main(rl + ["--episodes", "16"])
+    assert [e["update"] for e in two["evals"]] == [1]
+    assert {k: v for k, v in two["evals"][0].items() if k != "update"} == one["after"]
+
+
+def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path):
+    """--reward sparse (the REINFORCE++ row): each rollout's return is its success, 1 or 0."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("sft.pt",))
+    s = L.main(["--stage", "rl", "--out", str(tmp_path), "--episodes", "32", "--eval-episodes", "1",
+                "--kernel", "constant", "--reward", "sparse", "--ranks", "1"])
+    assert s["row"] == "REINFORCE++ (sparse)" and s["reward"] == "sparse"
+    with open(tmp_path / "rl-constant-sparse.jsonl") as f:
+        ups = [r for r in map(json.loads, f) if "update" in r]
+    assert len(ups) == 2
+    for r in ups:
+        assert r["ret"] == pytest.approx(r["sr"] / 100)   # the mean return is the success rate
+
+
+def _bootstrap_reference(a, b, rng, n):
+    """A loop: resample training seeds, then evaluation seeds, then episodes, the same draws for
+    both rows, and the 2.5 and 97.5 percentiles of the mean difference."""
+    K, S, E = a.shape
+    means = []
+    for _ in range(n):
+        k = rng.integers(K, size=K)
+        s = rng.integers(S, size=S)
+        e = rng.integers(E, size=E)
+        means.append(np.mean([a[i][j][e].mean() - b[i][j][e].mean() for i in k for j in s]))
+    return np.percentile(means, [2.5, 97.5])
+
+
+def test_paired_bootstrap_interval():
+    rng = np.random.default_rng(0)
+    hard = rng.random((2, 3, 200)) < 0.5                    # what both rows share per episode
+    a = hard | (rng.random(hard.shape) < 0.1)
+    b = hard.copy()
+    mean, lo, hi = L.paired_difference(a, b, np.random.default_rng(1), n=4000)
+    assert mean == pytest.approx((a.astype(float) - b).mean())
+    ref_lo, ref_hi = _bootstrap_reference(a.astype(float), b.astype(float), rng, 2000)
+    assert lo == pytest.approx(ref_lo, abs=0.01) and hi == pytest.approx(ref_hi, abs=0.01)
+    assert 0 < lo < mean < hi                                # paired: the shared part cancels
+    assert hi - lo < 0.05                                    # unpaired, about 0.08
+    same = L.paired_difference(a, a, rng)
+    assert same == (0.0, 0.0, 0.0)
+
+
+def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
+    """--stage table: a run whose checkpoint and evaluation exist is not redone, a run cut off
+    midway is trained anew, and each row's figures are its runs' evaluations."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("sft.pt",))
+    monkeypatch.setattr(L, "TABLE_RUNS", (("timestep", "dense"), ("constant", "dense")))
+    argv = ["--stage", "table", "--out", str(tmp_path), "--episodes", "16", "--eval-episodes", "2",
+            "--eval-seeds", "2", "--train-seeds", "1", "--ranks", "1"]
+    first = L.main(argv)
+    assert list(first["rows"]) == ["No Training", "SFT", "HAPO (sigma=30)", "HAPO (sigma=inf)"]
+    with open(tmp_path / "rl-constant.eval.json") as f:
+        rec = json.load(f)
+    sr = [100 * np.mean(e["success"]) for e in rec["per_episode"]]
+    assert first["rows"]["HAPO (sigma=inf)"]["mean"]["sr"] == pytest.approx(np.mean(sr))
+    assert list(first["paired"]) == ["HAPO (sigma=30) - HAPO (sigma=inf)"]
+    table = (tmp_path / "table.md").read_text()
+    calls = []
+    real = L.stage_rl
+    monkeypatch.setattr(L, "stage_rl", lambda cfg, device: calls.append(cfg) or real(cfg, device))
+    again = L.main(argv)
+    assert calls == [] and (tmp_path / "table.md").read_text() == table
+    assert again["rows"] == first["rows"]
+    ck = torch.load(tmp_path / "rl-constant.pt", weights_only=True)
+    ck["update"] = 0                                         # as a run interrupted at its start
+    torch.save(ck, tmp_path / "rl-constant.pt")
+    (tmp_path / "rl-constant.eval.json").unlink()
+    third = L.main(argv)
+    assert [(c.kernel, c.seed) for c in calls] == [("constant", 0)]
+    figures = [{k: (r["mean"], r["std"]) for k, r in x["rows"].items()} for x in (first, third)]
+    assert figures[0] == figures[1]                          # the same seed: the same run
 
 
 def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
