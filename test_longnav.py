@@ -22,7 +22,7 @@ import torch
 import longnav as L
 
 
-# ---------------------------------------------------------------------------- hand-built houses
+# ------------------------------------------------------------ hand-built houses
 def box_walls(x0, y0, x1, y1, room, doors=()):
     """Inset walls of one rectangular room; doors: (side, centre along the side) gaps of DOOR_M."""
     w, out = L.WALL_R, []
@@ -60,7 +60,9 @@ def clearance(house, pts):
     for x0, y0, x1, y1, _ in house.walls:              # segments of radius WALL_R
         a, b = np.array([x0, y0]), np.array([x1, y1])
         t = np.clip(((p[:, 0] - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
-        out = np.minimum(out, np.linalg.norm(p[:, 0] - (a + t[:, None] * (b - a)), axis=1) - L.WALL_R)
+        out = np.minimum(
+            out, np.linalg.norm(p[:, 0] - (a + t[:, None] * (b - a)), axis=1) - L.WALL_R
+        )
     for o in house.objects:                             # axis-aligned boxes
         q = np.maximum(np.abs(p[:, 0] - (o.x, o.y)) - (o.hx, o.hy), 0)
         out = np.minimum(out, np.linalg.norm(q, axis=1))
@@ -73,7 +75,7 @@ def body_in(house, x, y, heading=0):
     return b
 
 
-# ---------------------------------------------------------------------------- world: physics
+# ------------------------------------------------------------ world: physics
 def test_same_seed_same_house_frames_rewards_and_demo():
     runs = []
     for _ in range(2):
@@ -89,7 +91,9 @@ def test_same_seed_same_house_frames_rewards_and_demo():
     (h1, f1, r1, d1), (h2, f2, r2, d2) = runs
     assert h1 == h2
     assert np.array_equal(f1, f2) and r1 == r2
-    assert np.array_equal(d1["actions"], d2["actions"]) and np.array_equal(d1["frames"], d2["frames"])
+    assert np.array_equal(d1["actions"], d2["actions"]) and np.array_equal(
+        d1["frames"], d2["frames"]
+    )
     L.episode.cache_clear()
     assert L.make_house(np.random.default_rng(5)) != L.make_house(np.random.default_rng(6))
 
@@ -110,7 +114,8 @@ def test_agent_never_inside_a_wall_or_object():
 def test_reward_stays_finite_where_the_grid_sees_no_free_cell():
     env = L.NavEnv()
     env.reset(1_000_917)
-    x, y = 15.592506350946113, 6.989926641600181      # a 0.45 m gap between furniture, found by a random walk
+    # a 0.45 m gap between furniture, found by a random walk
+    x, y = 15.592506350946113, 6.989926641600181
     assert np.isinf(env.grid.lookup(env.goal, [(x, y)])[0])
     env.body.place(x, y, 0)
     _, r, *_ = env.step(L.LEFT)
@@ -124,7 +129,10 @@ def test_forward_moves_a_quarter_metre_in_free_space():
         assert b.pos == pytest.approx((3.0 + 0.25 * k, 2.0), abs=1e-9)
     b = body_in(hall(), 3.0, 2.0, heading=4)      # 120 degrees
     b.act(L.FORWARD)
-    assert b.pos == pytest.approx((3.0 + 0.25 * math.cos(math.radians(120)), 2.0 + 0.25 * math.sin(math.radians(120))), abs=1e-9)
+    assert b.pos == pytest.approx(
+        (3.0 + 0.25 * math.cos(math.radians(120)), 2.0 + 0.25 * math.sin(math.radians(120))),
+        abs=1e-9,
+    )
 
 
 def test_forward_does_not_pass_a_wall_hit_head_on():
@@ -173,18 +181,21 @@ def test_occupancy_grid_matches_pymunk():
     space = L.Body(house).space
     pts = grid.centers.reshape(-1, 2)
     solid = pymunk.ShapeFilter(mask=L.WALLS | L.OBJS)
-    hit = np.array([space.point_query_nearest(tuple(p), L.AGENT_R, solid) is not None for p in pts.tolist()])
+    hit = np.array(
+        [space.point_query_nearest(tuple(p), L.AGENT_R, solid) is not None for p in pts.tolist()]
+    )
     assert np.mean(hit) > 0.1
     free = grid.free.ravel()
-    # pymunk: something within AGENT_R of the centre <=> the disc does not fit (ties at the boundary aside)
+    # pymunk: something within AGENT_R of the centre <=> the disc does not fit (boundary ties aside)
     assert np.mean(free == ~hit) > 0.999
     assert np.array_equal(free, clearance(house, pts) >= L.AGENT_R)       # the geometry written out
 
 
-# ---------------------------------------------------------------------------- world: geodesics, reward, SPL
+# ------------------------------------------------------------ world: geodesics, reward, SPL
 def test_geodesic_field_on_a_hand_built_layout():
     grid = L.Grid(two_rooms())
-    c = L.CELL / 2                                             # cell centres sit at odd multiples of it
+    # cell centres sit at odd multiples of it
+    c = L.CELL / 2
     field = grid.field_to([(2 + c, 2 + c)])
     d = lambda x, y: grid.lookup(field, [(x, y)])[0]
     assert d(2 + c, 2 + c) == pytest.approx(0.0, abs=1e-9)
@@ -204,7 +215,14 @@ def test_geodesic_field_on_a_hand_built_layout():
     # a steep approach to a 1 m doorway is where 0.25 m cells are coarsest (see Grid's docstring)
     assert around - 0.05 <= grid.lookup(grid.field_to([a]), [b])[0] <= 1.25 * around
     # No door: the other room is unreachable.
-    sealed = L.House(1, 2, ("living_room", "kitchen"), (), tuple(box_walls(0, 0, 4, 4, 0) + box_walls(4, 0, 8, 4, 1)), ())
+    sealed = L.House(
+        1,
+        2,
+        ("living_room", "kitchen"),
+        (),
+        tuple(box_walls(0, 0, 4, 4, 0) + box_walls(4, 0, 8, 4, 1)),
+        (),
+    )
     g2 = L.Grid(sealed)
     assert np.isinf(g2.lookup(g2.field_to([(2.0, 2.0)]), [(6.0, 2.0)])[0])
 
@@ -213,7 +231,8 @@ def test_goal_distance_is_to_the_object_surface():
     house = two_rooms([L.Obj("toilet", 7.0, 2.0, 0.3, 0.3)])
     grid = L.Grid(house)
     goal = L.goal_fields(grid, house, ["toilet"])[0]
-    c = L.CELL / 2                                        # at cell centres, straight through the door
+    # at cell centres, straight through the door
+    c = L.CELL / 2
     assert grid.lookup(goal, [(5 + c, 2 + c)])[0] == pytest.approx(7.0 - 0.3 - (5 + c), abs=1e-9)
     assert grid.lookup(goal, [(1 + c, 2 + c)])[0] == pytest.approx(7.0 - 0.3 - (1 + c), abs=1e-9)
 
@@ -276,7 +295,7 @@ def test_bad_actions_and_steps_after_the_end_raise_clear_errors():
         L.NavEnv().step(L.FORWARD)
 
 
-# ---------------------------------------------------------------------------- camera
+# ------------------------------------------------------------ camera
 def _direction(rgb):
     v = np.asarray(rgb, float)
     return v / np.linalg.norm(v)
@@ -309,7 +328,8 @@ def test_camera_shows_the_object_in_front_and_the_wall_above_it():
     sofa_cols = np.flatnonzero(cols[:, 0] == list(L.OBJECTS).index("sofa"))
     assert set(on) <= set(sofa_cols) and np.all(cols[cols[:, 0] < 0, 2] == np.inf)
     np.testing.assert_allclose(cols[on, 2], z_obj, atol=1e-3)
-    np.testing.assert_allclose(cols[8:-8, 3], z_wall, atol=1e-3)              # the edges see the side walls
+    # the edges see the side walls
+    np.testing.assert_allclose(cols[8:-8, 3], z_wall, atol=1e-3)
     assert np.all(cols[:, 1] == list(L.ROOM_TYPES).index("living_room"))
 
 
@@ -321,7 +341,9 @@ def pymunk_columns(body, house):
     out, ray = [], 100.0
     for a in math.radians(body.heading * L.TURN_DEG) + L.COL_ANGLES:
         end, row = (x + ray * math.cos(a), y + ray * math.sin(a)), [-1, -1, np.inf, np.inf]
-        hit = body.space.segment_query_first((x, y), end, 0.0, pymunk.ShapeFilter(mask=L.WALLS | L.OBJS))
+        hit = body.space.segment_query_first(
+            (x, y), end, 0.0, pymunk.ShapeFilter(mask=L.WALLS | L.OBJS)
+        )
         if isinstance(hit.shape, pymunk.Poly):
             c = hit.shape.bb.center()
             o = min(house.objects, key=lambda o: math.dist((o.x, o.y), c))
@@ -343,8 +365,12 @@ def test_camera_sees_what_pymunk_segment_queries_see():
         house = L.episode(L.TRAIN_SEEDS + s)[0]
         free = np.argwhere(L.Grid(house).free)
         for iy, ix in free[rng.integers(len(free), size=20)]:
-            b = body_in(house, (ix + rng.uniform(0.25, 0.75)) * L.CELL, (iy + rng.uniform(0.25, 0.75)) * L.CELL,
-                        int(rng.integers(12)))
+            b = body_in(
+                house,
+                (ix + rng.uniform(0.25, 0.75)) * L.CELL,
+                (iy + rng.uniform(0.25, 0.75)) * L.CELL,
+                int(rng.integers(12)),
+            )
             cols.append(L.render(b, house)[2])
             ref.append(pymunk_columns(b, house))
     cols, ref = np.array(cols), np.array(ref)
@@ -357,8 +383,15 @@ def test_strip_labels_are_shares_and_log_depths_of_the_columns(strips):
     """The pretraining labels of a strip, computed here from the columns by hand."""
     W = L.IMG_W // strips
     rng = np.random.default_rng(0)
-    cols = np.stack([rng.integers(-1, len(L.OBJECTS), (3, L.IMG_W)), rng.integers(0, len(L.ROOM_TYPES), (3, L.IMG_W)),
-                     rng.uniform(0.3, 5, (3, L.IMG_W)), rng.uniform(0.3, 9, (3, L.IMG_W))], -1)
+    cols = np.stack(
+        [
+            rng.integers(-1, len(L.OBJECTS), (3, L.IMG_W)),
+            rng.integers(0, len(L.ROOM_TYPES), (3, L.IMG_W)),
+            rng.uniform(0.3, 5, (3, L.IMG_W)),
+            rng.uniform(0.3, 9, (3, L.IMG_W)),
+        ],
+        -1,
+    )
     cols[..., 2] = np.where(cols[..., 0] < 0, np.inf, cols[..., 2])
     cols[0, :W, 0] = -1                                                 # a strip showing no object
     y = L.strip_labels(cols, strips)
@@ -373,7 +406,9 @@ def test_strip_labels_are_shares_and_log_depths_of_the_columns(strips):
                 assert y[n, p, o + k] == pytest.approx(np.mean(c[:, 1] == k))
             assert y[n, p, -2] == pytest.approx(np.mean(np.log(c[:, 3])), abs=1e-5)
             shows = c[:, 0] >= 0
-            assert y[n, p, -1] == pytest.approx(np.mean(np.log(c[shows, 2])) if shows.any() else 0.0, abs=1e-5)
+            assert y[n, p, -1] == pytest.approx(
+                np.mean(np.log(c[shows, 2])) if shows.any() else 0.0, abs=1e-5
+            )
     assert y[0, 0, 0] == 1.0 and y[0, 0, -1] == 0.0
 
 
@@ -383,15 +418,18 @@ def test_camera_wall_colour_and_slice_height_shrink_with_distance():
     for z in (4.0, 6.0, 8.0):
         img, seen, _ = L.render(body_in(house, 11.9 - z, 2.0, heading=0), house)
         col = img[:, L.IMG_W // 2].astype(float)
-        wall = np.array([_direction(px) @ _direction(L.ROOM_TYPES["living_room"][0]) > 0.999 for px in col])
+        wall = np.array(
+            [_direction(px) @ _direction(L.ROOM_TYPES["living_room"][0]) > 0.999 for px in col]
+        )
         heights.append(wall.sum())
         brightness.append(col[wall].mean())
-        assert abs(wall.sum() - L.FOCAL * L.WALL_H / z) <= 1.5, (z, wall.sum())  # pinhole slice height
+        # pinhole slice height
+        assert abs(wall.sum() - L.FOCAL * L.WALL_H / z) <= 1.5, (z, wall.sum())
         assert not seen
     assert heights[0] > heights[1] > heights[2] and brightness[0] > brightness[1] > brightness[2]
 
 
-# ---------------------------------------------------------------------------- demonstrator, horizons
+# ------------------------------------------------------------ demonstrator, horizons
 def test_demonstrator_succeeds_within_the_budget():
     demos = [L.demonstrate(s) for s in range(1_000_300, 1_000_340)]
     assert np.mean([d["success"] for d in demos]) >= 0.95
@@ -408,9 +446,17 @@ def test_demonstrator_never_peeks_at_where_the_target_is():
         env.reset(seed)
         rng = np.random.default_rng(seed)
         env.goal = rng.uniform(0, 30, env.goal.shape)
-        env.house = L.House(env.house.rows, env.house.cols, env.house.types, env.house.doors, env.house.walls,
-                            tuple(L.Obj(o.cat, o.x + 100, o.y - 100, o.hx, o.hy) if o.cat == env.category else o
-                                  for o in env.house.objects))
+        env.house = L.House(
+            env.house.rows,
+            env.house.cols,
+            env.house.types,
+            env.house.doors,
+            env.house.walls,
+            tuple(
+                L.Obj(o.cat, o.x + 100, o.y - 100, o.hx, o.hy) if o.cat == env.category else o
+                for o in env.house.objects
+            ),
+        )
         demo, actions = L.Demonstrator(env, np.random.default_rng(seed + 12345)), []
         for t in range(len(ref["actions"])):
             actions.append(demo.act())
@@ -421,7 +467,7 @@ def test_demonstrator_never_peeks_at_where_the_target_is():
 
 
 def _close_visits(seeds):
-    """Non-target objects the demonstrator came within 1 m of (box surface) while looking at them."""
+    """Non-target objects the demonstrator came within 1 m of (box surface) while seeing them."""
     n = 0
     for seed in seeds:
         env, close = L.NavEnv(), set()
@@ -432,7 +478,10 @@ def _close_visits(seeds):
             x, y = env.body.pos
             for c, _, _, i in env.seen:
                 o = env.house.objects[i]
-                if c != env.category and math.hypot(max(abs(x - o.x) - o.hx, 0), max(abs(y - o.y) - o.hy, 0)) < 1.0:
+                if (
+                    c != env.category
+                    and math.hypot(max(abs(x - o.x) - o.hx, 0), max(abs(y - o.y) - o.hy, 0)) < 1.0
+                ):
                     close.add((seed, i))
             env.step(a)
         n += len(close)
@@ -488,7 +537,7 @@ def test_oracle_horizon_is_twice_a_shortest_path_follower():
     assert grid.lookup(goal, [b.pos])[0] <= L.SUCCESS_M
 
 
-# ---------------------------------------------------------------------------- model: cache, pruning
+# ------------------------------------------------------------ model: cache, pruning
 def _walker(seed=0, stop=-3.0):
     """An untrained policy that seldom stops, so rollouts are long and ragged."""
     torch.manual_seed(seed)
@@ -511,7 +560,9 @@ def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
     pol = _walker()
     eps = [L.rollout(pol, [1_000_500 + i], [i], n, delta, record=True)[0]
            for i, n in enumerate([9, 31, 40])]
-    batch = L.rollout(pol, [1_000_500 + i for i in range(6)], range(6), 40, delta, rows=3, record=True)
+    batch = L.rollout(
+        pol, [1_000_500 + i for i in range(6)], range(6), 40, delta, rows=3, record=True
+    )
     for group in (eps, batch):
         assert len({len(e["actions"]) for e in group}) >= 2                   # ragged
         rec = torch.as_tensor(np.concatenate([e["logp"] for e in group])).float()
@@ -524,7 +575,9 @@ def test_the_padded_pass_for_gpus_gives_the_per_episode_logits():
     """On CUDA a minibatch is one padded, masked pass; on a CPU one causal pass per episode. Both
     must read the same logits at every action token of a ragged batch."""
     pol = _walker(4)
-    eps = L.rollout(pol, [1_000_520 + i for i in range(5)], range(5), 35, L.Config().delta, rows=5, record=True)
+    eps = L.rollout(
+        pol, [1_000_520 + i for i in range(5)], range(5), 35, L.Config().delta, rows=5, record=True
+    )
     assert len({len(e["actions"]) for e in eps}) >= 3
     with torch.no_grad():
         (a, ia, sa), (b, ib, sb) = pol(eps, padded=False), pol(eps, padded=True)
@@ -567,13 +620,17 @@ def test_recorded_features_are_the_encoders_features_of_the_replayed_frames():
     renders the same frames, and the frozen encoder gives them the recorded features (to float
     rounding: the rollout encodes a batch of its rows, here all frames at once)."""
     pol = _walker(3)
-    eps = L.rollout(pol, [1_000_510, 1_000_511, 1_000_512], [1, 2, 3], 30, L.Config().delta, rows=2, record=True)
+    eps = L.rollout(
+        pol, [1_000_510, 1_000_511, 1_000_512], [1, 2, 3], 30, L.Config().delta, rows=2, record=True
+    )
     for ep in eps:
         env = L.NavEnv(30)
         frames = [env.reset(ep["seed"])[0]["rgb"]]
         for a in ep["actions"][:-1]:
             frames.append(env.step(int(a))[0]["rgb"])
-        np.testing.assert_allclose(ep["feats"], pol.encode(np.stack(frames)).numpy(), rtol=0, atol=1e-5)
+        np.testing.assert_allclose(
+            ep["feats"], pol.encode(np.stack(frames)).numpy(), rtol=0, atol=1e-5
+        )
 
 
 def _features(frames, seed=0):
@@ -582,7 +639,7 @@ def _features(frames, seed=0):
 
 
 def _reference_masks(feats, delta):
-    """Eq. (6) written out: keep a token iff its max cosine to every kept token before is < delta."""
+    """Eq. (6) written out: keep a token iff its max cosine to the kept tokens before is < delta."""
     feats = feats / np.linalg.norm(feats, axis=-1, keepdims=True)
     hist, masks = np.zeros((0, feats.shape[-1])), []
     for t, f in enumerate(feats):
@@ -594,7 +651,13 @@ def _reference_masks(feats, delta):
 
 def test_pruning_rule_first_frame_and_delta_one():
     frames = _features(L.demonstrate(1_000_600)["frames"])
-    ragged = [frames, _features(L.demonstrate(1_000_603)["frames"]), frames[:7], frames[::-1][:30].copy()]  # batched together
+    # batched together
+    ragged = [
+        frames,
+        _features(L.demonstrate(1_000_603)["frames"]),
+        frames[:7],
+        frames[::-1][:30].copy(),
+    ]
     for delta in (0.9, L.Config().delta):
         masks = L.prune_masks(ragged, delta, rows=3)
         assert masks[0][0].all() and not masks[0].all()
@@ -625,25 +688,29 @@ def test_pruned_tokens_have_no_influence_on_any_output():
         scribbled["feats"][t, p] = rng.normal(0, 3, L.FEAT)
     np.testing.assert_allclose(_onepass_logp(pol, [scribbled]), _onepass_logp(pol, [ep]), atol=1e-6)
     t, p = map(int, np.argwhere(ep["keep"][1:])[0])
-    scribbled["feats"][t + 1, p] *= -1                                          # a kept token does count
+    # a kept token does count
+    scribbled["feats"][t + 1, p] *= -1
     assert (_onepass_logp(pol, [scribbled]) - _onepass_logp(pol, [ep])).abs().max() > 1e-4
 
 
 def test_rope_scores_depend_only_on_how_many_steps_apart():
     torch.manual_seed(0)
-    q, k = torch.randn(2, 1, 5, 2, 16).unbind(0)                              # (B, S, heads, head_dim)
+    # (B, S, heads, head_dim)
+    q, k = torch.randn(2, 1, 5, 2, 16).unbind(0)
     pos_q, pos_k = torch.tensor([[0, 3, 3, 7, 40]]), torch.tensor([[1, 1, 9, 2, 300]])
 
     def scores(pq, pk):
         return torch.einsum("bshd,bshd->bsh", L.rope(q, pq), L.rope(k, pk))
     plain = torch.einsum("bshd,bshd->bsh", q, k)
-    assert torch.allclose(L.rope(q, torch.zeros_like(pos_q)), q)                 # t = 0: no rotation
-    assert torch.allclose(scores(pos_q, pos_q), plain, atol=1e-5)                # same step: as without
+    # t = 0: no rotation
+    assert torch.allclose(L.rope(q, torch.zeros_like(pos_q)), q)
+    # same step: as without
+    assert torch.allclose(scores(pos_q, pos_q), plain, atol=1e-5)
     assert torch.allclose(scores(pos_q + 57, pos_k + 57), scores(pos_q, pos_k), atol=1e-4)
     assert not torch.allclose(scores(pos_q, pos_k), scores(pos_q, pos_k + 1), atol=1e-2)
 
 
-# ---------------------------------------------------------------------------- imitation
+# ------------------------------------------------------------ imitation
 def test_il_loss_counts_only_action_positions():
     pol = _walker(2)
     eps = L.rollout(pol, [1_000_700, 1_000_701], [0, 1], 20, L.Config().delta, record=True)
@@ -662,7 +729,8 @@ def test_il_loss_counts_only_action_positions():
 
 def test_instruction_check_measures_p_stop_under_right_and_wrong_goals():
     """With the blocks silenced (zero output projections), the action token's logits are
-    head(LN(D(a_{t-1}) + goal + slot)) by hand: a goal-dependent STOP bias is what the check reads."""
+    head(LN(D(a_{t-1}) + goal + slot)) by hand: a goal-dependent STOP bias is what the check reads.
+    """
     torch.manual_seed(0)
     pol = L.Policy()
     with torch.no_grad():
@@ -680,16 +748,24 @@ def test_instruction_check_measures_p_stop_under_right_and_wrong_goals():
             for d in demos:
                 t = np.flatnonzero(d["actions"] == L.STOP)
                 prev = np.where(t > 0, d["actions"][t - 1], L.START)
-                x = pol.act.weight[prev] + pol.instr.weight[(d["cat"] + shift) % 6] + pol.slot.weight[pol.slot_act]
+                x = (
+                    pol.act.weight[prev]
+                    + pol.instr.weight[(d["cat"] + shift) % 6]
+                    + pol.slot.weight[pol.slot_act]
+                )
                 ps += torch.softmax(pol.head(pol.ln(x))[:, :4], -1)[:, L.STOP].tolist()
             p.append(np.mean(ps))
-    assert got["right"] == pytest.approx(p[0], rel=1e-4) and got["wrong"] == pytest.approx(np.mean(p[1:]), rel=1e-4)
+    assert got["right"] == pytest.approx(p[0], rel=1e-4) and got["wrong"] == pytest.approx(
+        np.mean(p[1:]), rel=1e-4
+    )
     assert abs(got["right"] - got["wrong"]) > 1e-3  # the goal does change it here
 
 
 def test_length_balanced_sampler_flattens_the_length_histogram():
     rng = np.random.default_rng(0)
-    lengths = np.r_[rng.integers(1, 50, 800), rng.integers(50, 150, 150), rng.integers(150, 400, 50)]
+    lengths = np.r_[
+        rng.integers(1, 50, 800), rng.integers(50, 150, 150), rng.integers(150, 400, 50)
+    ]
     bins = lengths // 50
     share = lambda idx: np.bincount(bins[idx], minlength=bins.max() + 1) / len(idx)
     uniform = share(L.LengthSampler(lengths, "uniform", np.random.default_rng(1))(20_000))
@@ -699,7 +775,7 @@ def test_length_balanced_sampler_flattens_the_length_histogram():
     assert raw[0] > 0.7 and np.abs(raw - target).max() > 3 * target
 
 
-# ---------------------------------------------------------------------------- HAPO
+# ------------------------------------------------------------ HAPO
 def ragged(rng, n, lo=1, hi=40, outcome=False):
     lens = rng.integers(lo, hi, n)
     if outcome:
@@ -727,13 +803,17 @@ def test_discounted_returns():
 def test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus(n_new):
     rng = np.random.default_rng(n_new)
     R = ragged(rng, 12)
-    A, G, V = L.hapo_advantages(R, list(range(12)), n_new, "constant", gamma=0.95, loo=False, norm="batch")
+    A, G, V = L.hapo_advantages(
+        R, list(range(12)), n_new, "constant", gamma=0.95, loo=False, norm="batch"
+    )
     ref = whiten([returns(r, 0.95) for r in R[-n_new:]])
     for a, b in zip(A, ref):
         np.testing.assert_allclose(a, b, atol=1e-10)
     # outcome rewards, outcome features, leave-one-out: the LOO baseline is affine in the score
     R = ragged(rng, 12, outcome=True)
-    A, _, _ = L.hapo_advantages(R, list(range(12)), n_new, "constant", gamma=1.0, loo=True, outcome=True, norm="batch")
+    A, _, _ = L.hapo_advantages(
+        R, list(range(12)), n_new, "constant", gamma=1.0, loo=True, outcome=True, norm="batch"
+    )
     for a, b in zip(A, whiten([returns(r, 1.0) for r in R[-n_new:]])):
         np.testing.assert_allclose(a, b, atol=1e-10)
 
@@ -741,7 +821,9 @@ def test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus(n_new):
 def test_leave_one_out_with_dense_rewards_is_not_reinforce_plus_plus():
     rng = np.random.default_rng(3)
     R = ragged(rng, 10)
-    A, _, _ = L.hapo_advantages(R, list(range(10)), 10, "constant", gamma=0.95, loo=True, norm="batch")
+    A, _, _ = L.hapo_advantages(
+        R, list(range(10)), 10, "constant", gamma=0.95, loo=True, norm="batch"
+    )
     ref = whiten([returns(r, 0.95) for r in R])
     assert max(np.abs(a - b).max() for a, b in zip(A, ref)) > 1e-3
 
@@ -792,13 +874,18 @@ def test_trajectory_kernel_outcome_no_loo_group_norm_is_grpo():
     groups = [0, 0, 0, 0, 1, 1, 1, 2, 3, 3]
     R = ragged(rng, len(groups), outcome=True)
     R[5] = R[4] * 1.0                                # ties are fine
-    A, _, _ = L.hapo_advantages(R, groups, len(R), "trajectory", gamma=1.0, loo=False, outcome=True, norm="group")
+    A, _, _ = L.hapo_advantages(
+        R, groups, len(R), "trajectory", gamma=1.0, loo=False, outcome=True, norm="group"
+    )
     ref = grpo([r.sum() for r in R], groups)
     for a, b, r, g in zip(A, ref, R, groups):
-        lone = groups.count(g) == 1                    # documented difference: 0, not verl's raw score
+        # documented difference: 0, not verl's raw score
+        lone = groups.count(g) == 1
         np.testing.assert_allclose(a, np.full(len(r), 0.0 if lone else b), atol=1e-9)
     same = [np.r_[np.zeros(3), 2.0] for _ in range(3)]  # all-equal group: zero advantage
-    A, _, _ = L.hapo_advantages(same, [7, 7, 7], 3, "trajectory", gamma=1.0, loo=False, outcome=True, norm="group")
+    A, _, _ = L.hapo_advantages(
+        same, [7, 7, 7], 3, "trajectory", gamma=1.0, loo=False, outcome=True, norm="group"
+    )
     assert all(np.all(a == 0) for a in A)
 
 
@@ -807,14 +894,21 @@ def test_trajectory_kernel_outcome_loo_no_norm_is_rloo():
     groups = [0, 0, 0, 1, 1, 2]
     R = ragged(rng, len(groups), outcome=True)
     s = np.array([r.sum() for r in R])
-    A, _, _ = L.hapo_advantages(R, groups, len(R), "trajectory", gamma=1.0, loo=True, outcome=True, norm="none")
+    A, _, _ = L.hapo_advantages(
+        R, groups, len(R), "trajectory", gamma=1.0, loo=True, outcome=True, norm="none"
+    )
     for i, a in enumerate(A):
         others = [s[j] for j in range(len(s)) if groups[j] == groups[i] and j != i]
-        expect = s[i] - np.mean(others) if others else s[i]     # a group of one passes through (verl)
+        # a group of one passes through (verl)
+        expect = s[i] - np.mean(others) if others else s[i]
         np.testing.assert_allclose(a, expect, atol=1e-10)
         if others:
             n = len(others) + 1
-            assert expect == pytest.approx(n / (n - 1) * (s[i] - s[[j for j in range(len(s)) if groups[j] == groups[i]]].mean()))
+            assert expect == pytest.approx(
+                n
+                / (n - 1)
+                * (s[i] - s[[j for j in range(len(s)) if groups[j] == groups[i]]].mean())
+            )
 
 
 def naive_baseline(R, gamma, sigma, feature=lambda i, t: t):
@@ -841,13 +935,17 @@ def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
     rng = np.random.default_rng(6)
     R = ragged(rng, 7, hi=25)
     G_ref, V_ref = naive_baseline(R, 0.9, 4.0)
-    A, G, V = L.hapo_advantages(R, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none")
+    A, G, V = L.hapo_advantages(
+        R, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none"
+    )
     for a, g, v, gr, vr in zip(A, G, V, G_ref, V_ref):
         np.testing.assert_allclose(v, vr, atol=1e-10)
         np.testing.assert_allclose(a, gr - vr, atol=1e-10)
     R2 = [r.copy() for r in R]
     R2[3] = R2[3] * 10 + 5                           # trajectory 3's own returns change ...
-    _, _, V2 = L.hapo_advantages(R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none")
+    _, _, V2 = L.hapo_advantages(
+        R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none"
+    )
     np.testing.assert_allclose(V2[3], V[3], atol=1e-10)    # ... its baseline does not
     assert np.abs(V2[0] - V[0]).max() > 1e-6               # the others' do
 
@@ -855,9 +953,12 @@ def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
 def test_distance_kernel_regresses_on_the_steps_still_to_walk():
     rng = np.random.default_rng(16)
     R = ragged(rng, 6, hi=20)
-    D = [rng.uniform(0, 12, len(r) + 1) for r in R]      # geodesic distance before each step, and at the end
+    # geodesic distance before each step, and at the end
+    D = [rng.uniform(0, 12, len(r) + 1) for r in R]
     G_ref, V_ref = naive_baseline(R, 0.9, 5.0, lambda i, t: round(D[i][t] / 0.25))
-    A, G, V = L.hapo_advantages(R, list(range(6)), 6, "distance", sigma=5.0, gamma=0.9, loo=True, norm="none", dists=D)
+    A, G, V = L.hapo_advantages(
+        R, list(range(6)), 6, "distance", sigma=5.0, gamma=0.9, loo=True, norm="none", dists=D
+    )
     for a, v, gr, vr in zip(A, V, G_ref, V_ref):
         np.testing.assert_allclose(v, vr, atol=1e-10)
         np.testing.assert_allclose(a, gr - vr, atol=1e-10)
@@ -869,19 +970,26 @@ def test_return_correlation_is_pearsons():
     rng = np.random.default_rng(17)
     G, f = [rng.normal(size=n) for n in (5, 9)], [rng.uniform(size=n) for n in (5, 9)]
     g, x = np.concatenate(G), np.concatenate(f)
-    expect = ((g - g.mean()) * (x - x.mean())).sum() / math.sqrt(((g - g.mean()) ** 2).sum() * ((x - x.mean()) ** 2).sum())
+    expect = ((g - g.mean()) * (x - x.mean())).sum() / math.sqrt(
+        ((g - g.mean()) ** 2).sum() * ((x - x.mean()) ** 2).sum()
+    )
     assert L.correlation(G, f) == pytest.approx(expect, abs=1e-12)
-    assert L.correlation([np.ones(4)], [np.arange(4)]) == 0.0              # a constant: no correlation, not nan
+    # a constant: no correlation, not nan
+    assert L.correlation([np.ones(4)], [np.arange(4)]) == 0.0
 
 
 def test_timestep_kernel_limits():
     rng = np.random.default_rng(7)
     R = ragged(rng, 8, lo=5, hi=30)
-    wide = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e7, gamma=0.95, norm="none")[2]
+    wide = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e7, gamma=0.95, norm="none")[
+        2
+    ]
     const = L.hapo_advantages(R, list(range(8)), 8, "constant", gamma=0.95, norm="none")[2]
     for a, b in zip(wide, const):
         np.testing.assert_allclose(a, b, atol=1e-6)
-    narrow = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e-2, gamma=0.95, norm="none")[2]
+    narrow = L.hapo_advantages(
+        R, list(range(8)), 8, "timestep", sigma=1e-2, gamma=0.95, norm="none"
+    )[2]
     G = [returns(r, 0.95) for r in R]
     for i, v in enumerate(narrow):
         for t in range(len(v)):
@@ -904,12 +1012,13 @@ def test_degenerate_buffers_give_finite_documented_values():
     A, _, V = L.hapo_advantages(short, [0, 1, 2], 3, "timestep", norm="batch")
     np.testing.assert_allclose([v[0] for v in V], [1.0, 2.0, 0.0])
     assert all(np.all(np.isfinite(a)) for a in A)
-    lone = [np.ones(3), np.ones(300)]                             # steps only one trajectory reached
+    # steps only one trajectory reached
+    lone = [np.ones(3), np.ones(300)]
     A, _, V = L.hapo_advantages(lone, [0, 1], 2, "timestep", sigma=1.0, norm="batch")
     assert np.all(np.isfinite(V[1])) and np.all(np.isfinite(A[1])) and V[1][-1] == 0.0
 
 
-# ---------------------------------------------------------------------------- PPO
+# ------------------------------------------------------------ PPO
 def _ppo_inputs(seed, n=64, trajs=4):
     g = torch.Generator().manual_seed(seed)
     logits = torch.randn(n, 4, generator=g, requires_grad=True)
@@ -933,7 +1042,8 @@ def test_at_theta_old_the_gradient_is_the_plain_policy_gradient():
     old = logp_all.gather(1, actions[:, None])[:, 0].detach()
     loss, _ = _ppo_loss(logits, actions, old, adv, logp_all.detach(), weight, cov_ratio=0)
     (g,) = torch.autograd.grad(loss, logits)
-    pg = -(weight * adv * torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]).sum()   # Eq. (11)
+    # Eq. (11)
+    pg = -(weight * adv * torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]).sum()
     (g_ref,) = torch.autograd.grad(pg, logits)
     torch.testing.assert_close(g, g_ref, atol=1e-7, rtol=1e-5)
 
@@ -942,8 +1052,15 @@ def _single(ratio, a, cov_ratio=0):
     logit = torch.zeros(1, 4, requires_grad=True)
     logp = torch.log_softmax(logit, -1)[0, 1].detach()
     old = logp - math.log(ratio)
-    loss, s = _ppo_loss(logit, torch.tensor([1]), old[None], torch.tensor([a]), torch.log_softmax(logit, -1).detach(),
-                         torch.ones(1), cov_ratio=cov_ratio)
+    loss, s = _ppo_loss(
+        logit,
+        torch.tensor([1]),
+        old[None],
+        torch.tensor([a]),
+        torch.log_softmax(logit, -1).detach(),
+        torch.ones(1),
+        cov_ratio=cov_ratio,
+    )
     (g,) = torch.autograd.grad(loss, logit)
     return loss.item(), g.abs().sum().item(), s
 
@@ -958,8 +1075,10 @@ def test_clip_bounds_are_asymmetric():
 def test_dual_clip_caps_the_loss_of_negative_advantages():
     loss, grad, _ = _single(10.0, -0.5)
     assert loss == pytest.approx(3 * 0.5, abs=1e-6) and grad == 0              # not 10 * 0.5
-    assert _single(2.0, -0.5)[0] == pytest.approx(2.0 * 0.5, abs=1e-6)        # below the cap: unclipped
-    assert _single(10.0, 0.5)[0] == pytest.approx(-1.28 * 0.5, abs=1e-6)      # positive A: ordinary clip
+    # below the cap: unclipped
+    assert _single(2.0, -0.5)[0] == pytest.approx(2.0 * 0.5, abs=1e-6)
+    # positive A: ordinary clip
+    assert _single(10.0, 0.5)[0] == pytest.approx(-1.28 * 0.5, abs=1e-6)
 
 
 def _one_step_grad(ratio, a):
@@ -975,9 +1094,9 @@ def test_the_dual_clip_and_clipcov_together():
     """Where the clips meet. The lower clip binds only A < 0, so A > 0 with rho < 0.8 keeps the full
     gradient of -A rho; the upper clip binds only A > 0, so for A < 0 and 1.28 < rho < 3 the loss is
     -A rho with its gradient, and past rho = 3 the dual clip makes it the constant -3 A. ClipCov's
-    candidates are the steps the PPO clip did not clip (as verl decides), which a dual-capped step is
-    not: it can be chosen, and choosing it changes no gradient (it has none), so the two never act
-    on the same step's gradient."""
+    candidates are the steps the PPO clip did not clip (as verl decides), which a dual-capped
+    step is not: it can be chosen, and choosing it changes no gradient (it has none), so the two
+    never act on the same step's gradient."""
     for ratio, a in ((0.6, 1.0), (0.75, 2.0), (1.5, -1.0), (2.9, -0.5)):
         loss, grad, _ = _single(ratio, a)
         assert loss == pytest.approx(-a * ratio, abs=1e-6)
@@ -1010,7 +1129,9 @@ def test_kl_is_the_full_kl_over_the_four_actions():
     old = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
     loss, s = _ppo_loss(logits, actions, old, adv, ref, weight, cov_ratio=0)
     assert s["kl"] == pytest.approx(kl.mean(), rel=1e-5)
-    no_kl, _ = _ppo_loss(logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, cov_ratio=0)
+    no_kl, _ = _ppo_loss(
+        logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, cov_ratio=0
+    )
     assert (loss - no_kl).item() == pytest.approx(L.KL_BETA * (weight.numpy() * kl).sum(), rel=1e-4)
 
 
@@ -1021,9 +1142,18 @@ def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
     actions = torch.randint(0, 4, (n,), generator=g)
     logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
     adv = torch.randn(n, generator=g) * 3
-    old = logp - torch.where(torch.rand(n, generator=g) < 0.3, 0.5, 0.0)    # 30 % of steps are clipped
+    # 30 % of steps are clipped
+    old = logp - torch.where(torch.rand(n, generator=g) < 0.3, 0.5, 0.0)
     weight = torch.full((n,), 1 / n)
-    loss, s = _ppo_loss(logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, torch.Generator().manual_seed(0))
+    loss, s = _ppo_loss(
+        logits,
+        actions,
+        old,
+        adv,
+        torch.log_softmax(logits, -1).detach(),
+        weight,
+        torch.Generator().manual_seed(0),
+    )
     per_step = torch.autograd.grad(loss, logits)[0].abs().sum(1)
     cov = (adv - adv.mean()) * (logp - logp.mean())
     ratio = torch.exp(logp - old)
@@ -1036,9 +1166,25 @@ def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
     assert torch.all((cov[dead] > 1) & (cov[dead] < 5))
 
 
-# ---------------------------------------------------------------------------- stages and CLI
-TINY = ["--demos", "6", "--sft-steps", "25", "--batch", "3", "--eval-episodes", "4", "--seed", "3", "--views", "300",
-        "--pretrain-steps", "30", "--ranks", "1"]
+# ------------------------------------------------------------ stages and CLI
+TINY = [
+    "--demos",
+    "6",
+    "--sft-steps",
+    "25",
+    "--batch",
+    "3",
+    "--eval-episodes",
+    "4",
+    "--seed",
+    "3",
+    "--views",
+    "300",
+    "--pretrain-steps",
+    "30",
+    "--ranks",
+    "1",
+]
 
 
 @pytest.fixture(scope="module")
@@ -1057,8 +1203,11 @@ def test_tiny_sft_run_lowers_the_loss_and_writes_a_loadable_checkpoint(sft_run):
     assert last == json.loads(json.dumps(summary))
     for m in (summary["untrained"], summary["trained"]):
         assert m["episodes"] == 4 and sum(b["episodes"] for b in m["bins"].values()) == 4
-    again = L.main(["--stage", "sft", "--out", out] + TINY)                  # demos come from the cache now
-    assert {k: v for k, v in again.items() if k != "seconds"} == {k: v for k, v in summary.items() if k != "seconds"}
+    # demos come from the cache now
+    again = L.main(["--stage", "sft", "--out", out] + TINY)
+    assert {k: v for k, v in again.items() if k != "seconds"} == {
+        k: v for k, v in summary.items() if k != "seconds"
+    }
 
 
 def _copy_caches(src, dst, names=("demos-", "encoder-")):
@@ -1087,39 +1236,97 @@ def _assert_same_sft(out, reference):
 def _encoder_weights(path, prefix="encoder."):
     state = torch.load(path, weights_only=True)
     state = state.get("model", state.get("encoder"))
-    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)} if prefix else state
+    return (
+        {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)} if prefix else state
+    )
 
 
 def test_tiny_rl_run(sft_run):
     out, sft = sft_run
-    assert set(sft["encoder_accuracy"]) == {"object", "wall"} and 0 < sft["pretrain_seconds"] < sft["seconds"]
-    summary = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "4", "--ppo-epochs", "1", "--ranks", "1"])
+    assert (
+        set(sft["encoder_accuracy"]) == {"object", "wall"}
+        and 0 < sft["pretrain_seconds"] < sft["seconds"]
+    )
+    summary = L.main(
+        [
+            "--stage",
+            "rl",
+            "--out",
+            out,
+            "--episodes",
+            "16",
+            "--eval-episodes",
+            "4",
+            "--ppo-epochs",
+            "1",
+            "--ranks",
+            "1",
+        ]
+    )
     assert summary["episodes"] == 16 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
-    assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)        # every kernel, on the same buffers
+    # every kernel, on the same buffers
+    assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)
     assert summary["value_error"] == summary["value_error_by_kernel"]["timestep"]
     assert os.path.exists(os.path.join(out, "rl-timestep-s30.pt"))
     with open(os.path.join(out, "rl-timestep-s30.jsonl")) as f:
         lines = [json.loads(x) for x in f]
-    assert lines[0]["update"] == 1 and {"sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200", "ve_by_kernel"} <= set(lines[0])
+    assert lines[0]["update"] == 1 and {
+        "sr",
+        "ret",
+        "loss",
+        "kl",
+        "entropy",
+        "clip_frac",
+        "ve",
+        "ve_t<200",
+        "ve_t>=200",
+        "ve_by_kernel",
+    } <= set(lines[0])
     assert lines[-1]["stage"] == "rl"
-    ups = [x for x in lines if "update" in x]                               # the run's correlation: the updates' mean
-    assert summary["return_correlation"] == pytest.approx(dict(timestep=np.mean([x["corr_t"] for x in ups]),
-                                                                distance=np.mean([x["corr_d"] for x in ups])))
+    # the run's correlation: the updates' mean
+    ups = [x for x in lines if "update" in x]
+    assert summary["return_correlation"] == pytest.approx(
+        dict(
+            timestep=np.mean([x["corr_t"] for x in ups]),
+            distance=np.mean([x["corr_d"] for x in ups]),
+        )
+    )
     assert all(-1 <= x["corr_t"] <= 1 and -1 <= x["corr_d"] <= 1 for x in ups)
-    # the vision encoder stays frozen: bit-identical in the pretraining cache, after SFT and after RL
+    # the vision encoder stays frozen: bit-identical in the pretraining cache, after SFT and RL
     [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
     pretrained = _encoder_weights(os.path.join(out, cache), prefix="")
     for ck in ("sft.pt", "rl-timestep-s30.pt"):
         after = _encoder_weights(os.path.join(out, ck))
-        assert after.keys() == pretrained.keys() and all(torch.equal(after[k], pretrained[k]) for k in after)
+        assert after.keys() == pretrained.keys() and all(
+            torch.equal(after[k], pretrained[k]) for k in after
+        )
     ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
     policy = L.Policy()
     policy.load_state_dict(ck["model"])
     start = L.fresh_policy(L.parse_args(TINY), torch.device("cpu"), policy.encoder)  # as stage_sft
     for name, w in start.state_dict().items():                        # ... while the rest learned
         assert torch.equal(w, ck["model"][name]) == name.startswith("encoder."), name
-    d = L.main(["--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "1", "--kernel", "distance", "--ranks", "1"])
-    assert d["row"] == "HAPO (distance, 30)" and d["sigma"] == 30 and os.path.exists(os.path.join(out, "rl-distance-s30.pt"))
+    d = L.main(
+        [
+            "--stage",
+            "rl",
+            "--out",
+            out,
+            "--episodes",
+            "16",
+            "--eval-episodes",
+            "1",
+            "--kernel",
+            "distance",
+            "--ranks",
+            "1",
+        ]
+    )
+    assert (
+        d["row"] == "HAPO (distance, 30)"
+        and d["sigma"] == 30
+        and os.path.exists(os.path.join(out, "rl-distance-s30.pt"))
+    )
     assert d["value_error"] == d["value_error_by_kernel"]["distance"]
 
 
@@ -1149,7 +1356,9 @@ def test_each_setting_a_cache_depends_on_changes_its_key_and_no_other_does(monke
     assert L.demos_key(cfg) != before
 
 
-def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(sft_run, tmp_path, capsys):
+def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(
+    sft_run, tmp_path, capsys
+):
     out, _ = sft_run
     [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
     cfg = L.parse_args(["--out", str(tmp_path)] + TINY)
@@ -1157,25 +1366,44 @@ def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(sft_ru
     encoder, _ = L.pretrain_encoder(cfg, torch.device("cpu"))
     assert "unreadable" in capsys.readouterr().out
     state = _encoder_weights(os.path.join(out, cache), prefix="")
-    assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in state.items())  # the same seed: the same encoder
+    # the same seed: the same encoder
+    assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in state.items())
     ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
-    ck["model"]["encoder.patch.bias"] += 0.01                                  # an encoder it never learned on
+    # an encoder it never learned on
+    ck["model"]["encoder.patch.bias"] += 0.01
     torch.save(ck, tmp_path / "sft.pt")
-    with pytest.raises(SystemExit, match="vision encoder in .* is not the one its policy learned on.*--stage sft"):
+    with pytest.raises(
+        SystemExit, match="vision encoder in .* is not the one its policy learned on.*--stage sft"
+    ):
         L.main(["--stage", "rl", "--out", str(tmp_path)])
 
 
-# ---------------------------------------------------------------------------- ranks (torch.distributed, gloo, localhost)
+# ------------------------------------------------------------ ranks (torch.distributed, gloo)
 def _hapo_update():
     """Rank-side: this rank's share of 16 short rollouts (4 groups of 4), gathered; HAPO advantages;
-    one PPO pass with SGD. Returns (advantages, gradient norm of each minibatch, parameters after)."""
+    one PPO pass with SGD. Returns (advantages, gradient norm of each minibatch, parameters after).
+    """
     pol = _walker(5)
     ref, opt = copy.deepcopy(pol).requires_grad_(False), torch.optim.SGD(pol.trainable(), lr=0.05)
     seeds, mine = [1_000_800 + i // 4 for i in range(16)], L.my_share(list(range(16)))
-    trajs = L.gather_ranks(L.rollout(pol, [seeds[i] for i in mine], [(7, i) for i in mine], 40, 0.995, record=True))
+    trajs = L.gather_ranks(
+        L.rollout(pol, [seeds[i] for i in mine], [(7, i) for i in mine], 40, 0.995, record=True)
+    )
     A = L.hapo_advantages([t["rewards"] for t in trajs], [t["seed"] for t in trajs], 16)[0]
-    stats = L.ppo_update(pol, ref, opt, trajs, A, np.random.default_rng(0).permutation(16), torch.Generator().manual_seed(0))
-    return [a.tolist() for a in A], [s["grad_norm"] for s in stats], torch.cat([p.detach().ravel() for p in pol.trainable()]).numpy()
+    stats = L.ppo_update(
+        pol,
+        ref,
+        opt,
+        trajs,
+        A,
+        np.random.default_rng(0).permutation(16),
+        torch.Generator().manual_seed(0),
+    )
+    return (
+        [a.tolist() for a in A],
+        [s["grad_norm"] for s in stats],
+        torch.cat([p.detach().ravel() for p in pol.trainable()]).numpy(),
+    )
 
 
 def test_shares_cover_every_item_once_and_balanced_shares_balance(monkeypatch):
@@ -1187,11 +1415,14 @@ def test_shares_cover_every_item_once_and_balanced_shares_balance(monkeypatch):
             monkeypatch.setattr(L, "rank", lambda: r)
             cont.append(L.my_share(items))
             bal.append(L.my_share(items, sizes))
-        assert sum(cont, []) == items and sorted(sum(bal, [])) == items      # each item once, in rank order
+        # each item once, in rank order
+        assert sum(cont, []) == items and sorted(sum(bal, [])) == items
         assert max(len(c) for c in cont) - min(len(c) for c in cont) <= 1
         loads = [sum(sizes[i] for i in b) for b in bal]
-        assert max(loads) - min(loads) <= max(sizes)                       # no rank waits long on another
-    assert [sum(sizes[i] for i in b) for b in bal] == [13, 13, 12, 12]     # 4 ranks: greedy, largest first
+        # no rank waits long on another
+        assert max(loads) - min(loads) <= max(sizes)
+    # 4 ranks: greedy, largest first
+    assert [sum(sizes[i] for i in b) for b in bal] == [13, 13, 12, 12]
 
 
 def test_two_ranks_make_the_same_update_as_one_process():
@@ -1199,7 +1430,8 @@ def test_two_ranks_make_the_same_update_as_one_process():
     minibatch-wide ClipCov make the update one process's over the same 16 trajectories."""
     A1, norms1, params1 = _hapo_update()
     ranks = L.launch(_hapo_update, 2)
-    assert ranks[0][0] == ranks[1][0]                                       # the same advantages on every rank
+    # the same advantages on every rank
+    assert ranks[0][0] == ranks[1][0]
     for a, b in zip(A1, ranks[0][0]):
         np.testing.assert_allclose(a, b, atol=1e-5)
     np.testing.assert_allclose(ranks[0][1], norms1, rtol=1e-5)             # the same gradients ...
@@ -1228,7 +1460,10 @@ def _failing_rl(out):
             raise RuntimeError("simulated failure\nsecond line")
         return real(*a, **k)
     L.rollout = rollout
-    return L.run_stage(L.parse_args(["--stage", "rl", "--out", out, "--episodes", "64", "--eval-episodes", "2"]), torch.device("cpu"))
+    return L.run_stage(
+        L.parse_args(["--stage", "rl", "--out", out, "--episodes", "64", "--eval-episodes", "2"]),
+        torch.device("cpu"),
+    )
 
 
 def test_a_failing_rank_ends_the_run_with_one_line_and_keeps_the_checkpoint(sft_run, tmp_path):
@@ -1423,13 +1658,22 @@ def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
         L.main(["--stage", "rl", "--out", str(tmp_path)])
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--stage", "fly"], "invalid choice"), (["--delta", "1.5"], "out of range"), (["--no-such-flag"], "unrecognized"),
-    (["--sigma", "0"], "out of range"), (["--kernel", "gaussian"], "invalid choice"), (["--heads", "5"], "divisible"),
-    (["--heads", "64"], "even width"), (["--strips", "3"], "strips of a multiple of 4"),
-    (["--strips", "32"], "strips of a multiple of 4"),
-    (["--sigma", "nan"], "finite"), (["--lr", "inf"], "finite"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--stage", "fly"], "invalid choice"),
+        (["--delta", "1.5"], "out of range"),
+        (["--no-such-flag"], "unrecognized"),
+        (["--sigma", "0"], "out of range"),
+        (["--kernel", "gaussian"], "invalid choice"),
+        (["--heads", "5"], "divisible"),
+        (["--heads", "64"], "even width"),
+        (["--strips", "3"], "strips of a multiple of 4"),
+        (["--strips", "32"], "strips of a multiple of 4"),
+        (["--sigma", "nan"], "finite"),
+        (["--lr", "inf"], "finite"),
+    ],
+)
 def test_bad_options_give_a_clear_error(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         L.parse_args(argv)
@@ -1459,7 +1703,8 @@ def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
     W, H = house.size
     assert m.shape == (H * 20, W * 20, 3)                                    # 20 px per metre
     x, y = start[0] * 20, (H - start[1]) * 20                                # y up
-    assert np.all(m[int(y), int(x)] == 0)                                    # the start: a black disc
+    # the start: a black disc
+    assert np.all(m[int(y), int(x)] == 0)
     tiles = min(16, s["steps"])
     assert v.shape == (-(-tiles // 4) * (L.IMG_H * 3 + 4), 4 * (L.IMG_W * 3 + 4), 3)
     assert s["success"] and s["steps"] > 0 and "policy" not in s and s["curves"] is None
@@ -1473,13 +1718,23 @@ def test_show_with_a_checkpoint_draws_the_policys_walk_beside_the_demonstrators(
     W, H = house.size
     m = _read_png(s["map"])[2]
     assert m.shape == (H * 20, 2 * W * 20 + 12, 3) and s["policy"].endswith("sft.pt")
-    x, y = start[0] * 20 + W * 20 + 12, (H - start[1]) * 20                  # its start, on the right map
+    # its start, on the right map
+    x, y = start[0] * 20 + W * 20 + 12, (H - start[1]) * 20
     assert np.all(m[int(y), int(x)] == 0)
-    ep = L.rollout(L.load_checkpoint(s["policy"], "cpu", "")[0], [3], [(3, 3)], L.EVAL_STEPS, L.Config().delta, rows=1)[0]
-    frames, path = L.walk(3, ep["actions"])                                   # the same walk, replayed
+    ep = L.rollout(
+        L.load_checkpoint(s["policy"], "cpu", "")[0],
+        [3],
+        [(3, 3)],
+        L.EVAL_STEPS,
+        L.Config().delta,
+        rows=1,
+    )[0]
+    # the same walk, replayed
+    frames, path = L.walk(3, ep["actions"])
     assert s["policy_steps"] == len(ep["actions"]) == len(frames) and len(path) == len(frames) + 1
     xe, ye = path[-1]
-    assert np.all(m[int((H - ye) * 20), int(xe * 20 + W * 20 + 12)] == 255)  # where it ended: a white disc
+    # where it ended: a white disc
+    assert np.all(m[int((H - ye) * 20), int(xe * 20 + W * 20 + 12)] == 255)
     v = _read_png(s["policy_views"])[2]
     assert v.shape[1] == 4 * (L.IMG_W * 3 + 4)
 
@@ -1491,10 +1746,14 @@ def test_learning_curves_put_the_curve_where_its_data_say(tmp_path):
     steps = np.arange(1, 501)
     loss = 3 - 2 * steps / 500 + 0.2 * np.sin(steps / 7)
     with open(tmp_path / "sft.jsonl", "w") as f:
-        f.writelines(json.dumps(dict(step=int(s), loss=float(v))) + "\n" for s, v in zip(steps, loss))
+        f.writelines(
+            json.dumps(dict(step=int(s), loss=float(v))) + "\n" for s, v in zip(steps, loss)
+        )
     img = _read_png(L.learning_curves(str(tmp_path)))[2].astype(int)
     black = np.all(img == 0, -1)
-    cols, rows = np.flatnonzero(black.sum(0) > img.shape[0] / 2), np.flatnonzero(black.sum(1) > img.shape[1] / 2)
+    cols, rows = np.flatnonzero(black.sum(0) > img.shape[0] / 2), np.flatnonzero(
+        black.sum(1) > img.shape[1] / 2
+    )
     (x0, x1), (y0, y1) = (cols.min(), cols.max()), (rows.min(), rows.max())
     mx, my = steps.reshape(10, 50).mean(1), loss.reshape(10, 50).mean(1)
     px = x0 + (mx - mx.min()) / (mx.max() - mx.min()) * (x1 - x0)
