@@ -2440,24 +2440,64 @@ def table_markdown(rows, paired, cfg):
               "| comparison | paired runs | SR | SPL | SR >200 |",
               "| --- | --- | --- | --- | --- |"]
     for name, p in paired.items():
-        cells = [f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]"
+        cells = [f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]" if p[k] else "-"
                  for k in ("sr", "spl", "sr>200")]
         lines.append(f"| {name} | {p['runs']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def table_figures(records, seconds, cfg):
+    """Each row's mean and spread over its runs (one run: over its evaluation seeds), and the
+    paired differences the paper's claims compare: sigma = 30 minus sigma = inf and minus the
+    per-trajectory kernel, on the training seeds both have."""
+    rows = {}
+    for label, recs in records.items():
+        if len(recs) > 1:
+            mean, std = spread([r["mean"] for r in recs])
+        else:
+            mean, std = recs[0]["mean"], recs[0]["std"]
+        known = [x for x in seconds.get(label, []) if x is not None]
+        rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=known)
+    paired = {}
+    rng = np.random.default_rng(cfg.seed)
+    ours = row_label(dataclasses.replace(cfg, kernel="timestep", reward="dense"))
+    for other in ("HAPO (sigma=inf)", "HAPO (per-traj)"):
+        n = min(len(records.get(ours, [])), len(records.get(other, [])))
+        if n == 0:
+            continue
+        far = np.array(records[ours][0]["oracle"]) > 200
+        p = dict(runs=n)
+        for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
+                                 ("sr>200", "success", far)):
+            a, b = (np.array([[ep[column] for ep in r["per_episode"]] for r in records[row][:n]])
+                    for row in (ours, other))
+            diff = paired_difference(a[..., pick], b[..., pick], rng) if a[..., pick].size else None
+            p[key] = [100 * x for x in diff] if diff else None
+        paired[f"{ours} - {other}"] = p
+    return rows, paired
 
 
 def stage_table(cfg, device):
     """The paper's multi-turn Table III from the run folder's sft.pt: No Training, SFT, and each
     RL row trained over training seeds 0..train_seeds-1, every checkpoint scored over evaluation
     seeds 0..eval_seeds-1. Resumable: a run whose checkpoint and evaluation exist is not redone
-    (a run cut off midway is trained anew), so the table builds over several invocations."""
+    (a run cut off midway is trained anew), so the table builds over several invocations; table.md
+    holds the runs done so far after each one."""
     t0 = time.time()
     sft_path = os.path.join(cfg.out, "sft.pt")
+    path = os.path.join(cfg.out, "table.md")
     sft, ck = load_checkpoint(sft_path, device, f"python longnav.py --stage sft --out {cfg.out}")
     untrained = fresh_policy(Config(**ck["config"]), device, sft.encoder)
     records = {"No Training": [evaluated(untrained, os.path.join(cfg.out, "untrained"), cfg)],
                "SFT": [evaluated(sft, sft_path[:-3], cfg)]}
     seconds = {}  # each RL row's runs' wall times, from their metrics files
+
+    def write():
+        rows, paired = table_figures(records, seconds, cfg)
+        md = table_markdown(rows, paired, cfg)
+        save_atomic(path, lambda f: f.write(md.encode()))
+        return rows, paired, md
+    write()
     head, rest = TABLE_RUNS[:2], TABLE_RUNS[2:]  # the headline's rows get their seeds first
     runs = [(r, k) for group in (head, rest) for k in range(cfg.train_seeds) for r in group]
     for i, ((kernel, reward), k) in enumerate(runs):
@@ -2469,32 +2509,8 @@ def stage_table(cfg, device):
         seconds.setdefault(row_label(c), []).append(run_seconds(stem))
         policy = load_checkpoint(stem + ".pt", device, "")[0]
         records.setdefault(row_label(c), []).append(evaluated(policy, stem, cfg))
-    rows = {}
-    for label, recs in records.items():
-        mean, std = spread([r["mean"] for r in recs]) if len(recs) > 1 else (recs[0]["mean"],
-                                                                              recs[0]["std"])
-        known = [x for x in seconds.get(label, []) if x is not None]
-        rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=known)
-    paired = {}
-    rng = np.random.default_rng(cfg.seed)
-    base = "HAPO (sigma=inf)", "HAPO (per-traj)"
-    ours = row_label(dataclasses.replace(cfg, kernel="timestep", reward="dense"))
-    for other in base:
-        n = min(len(records.get(ours, [])), len(records.get(other, [])))
-        if n == 0:
-            continue
-        far = np.array(records[ours][0]["oracle"]) > 200
-        p = dict(runs=n)
-        for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
-                                 ("sr>200", "success", far)):
-            a, b = ([[ep[column] for ep in r["per_episode"]] for r in records[row][:n]]
-                    for row in (ours, other))
-            diff = paired_difference(np.array(a)[..., pick], np.array(b)[..., pick], rng)
-            p[key] = [100 * x for x in diff]
-        paired[f"{ours} - {other}"] = p
-    md = table_markdown(rows, paired, cfg)
-    path = os.path.join(cfg.out, "table.md")
-    save_atomic(path, lambda f: f.write(md.encode()))
+        write()
+    rows, paired, md = write()
     print("\n" + md + f"table: {path}")
     return finish("table", dict(rows=rows, paired=paired, table=path,
                                 seconds=round(time.time() - t0, 1)))

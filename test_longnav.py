@@ -447,11 +447,7 @@ def test_demonstrator_never_peeks_at_where_the_target_is():
         rng = np.random.default_rng(seed)
         env.goal = rng.uniform(0, 30, env.goal.shape)
         env.house = L.House(
-            env.house.rows,
-            env.house.cols,
-            env.house.types,
-            env.house.doors,
-            env.house.walls,
+            env.house.rows, env.house.cols, env.house.types, env.house.doors, env.house.walls,
             tuple(
                 L.Obj(o.cat, o.x + 100, o.y - 100, o.hx, o.hy) if o.cat == env.category else o
                 for o in env.house.objects
@@ -1146,10 +1142,7 @@ def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
     old = logp - torch.where(torch.rand(n, generator=g) < 0.3, 0.5, 0.0)
     weight = torch.full((n,), 1 / n)
     loss, s = _ppo_loss(
-        logits,
-        actions,
-        old,
-        adv,
+        logits, actions, old, adv,
         torch.log_softmax(logits, -1).detach(),
         weight,
         torch.Generator().manual_seed(0),
@@ -1168,22 +1161,8 @@ def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
 
 # ------------------------------------------------------------ stages and CLI
 TINY = [
-    "--demos",
-    "6",
-    "--sft-steps",
-    "25",
-    "--batch",
-    "3",
-    "--eval-episodes",
-    "4",
-    "--seed",
-    "3",
-    "--views",
-    "300",
-    "--pretrain-steps",
-    "30",
-    "--ranks",
-    "1",
+    "--demos", "6", "--sft-steps", "25", "--batch", "3", "--eval-episodes", "4", "--seed", "3",
+    "--views", "300", "--pretrain-steps", "30", "--ranks", "1",
 ]
 
 
@@ -1241,28 +1220,20 @@ def _encoder_weights(path, prefix="encoder."):
     )
 
 
-def test_tiny_rl_run(sft_run):
+TINY_RL = ["--stage", "rl", "--episodes", "16", "--eval-episodes", "4", "--ranks", "1"]
+
+
+@pytest.fixture(scope="module")
+def rl_run(sft_run):
+    out, _ = sft_run
+    return L.main(TINY_RL + ["--out", out])
+
+
+def test_tiny_rl_run(sft_run, rl_run):
     out, sft = sft_run
-    assert (
-        set(sft["encoder_accuracy"]) == {"object", "wall"}
-        and 0 < sft["pretrain_seconds"] < sft["seconds"]
-    )
-    summary = L.main(
-        [
-            "--stage",
-            "rl",
-            "--out",
-            out,
-            "--episodes",
-            "16",
-            "--eval-episodes",
-            "4",
-            "--ppo-epochs",
-            "1",
-            "--ranks",
-            "1",
-        ]
-    )
+    assert set(sft["encoder_accuracy"]) == {"object", "wall"}
+    assert 0 < sft["pretrain_seconds"] < sft["seconds"]
+    summary = rl_run
     assert summary["episodes"] == 16 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
     # every kernel, on the same buffers
     assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)
@@ -1271,15 +1242,7 @@ def test_tiny_rl_run(sft_run):
     with open(os.path.join(out, "rl-timestep-s30.jsonl")) as f:
         lines = [json.loads(x) for x in f]
     assert lines[0]["update"] == 1 and {
-        "sr",
-        "ret",
-        "loss",
-        "kl",
-        "entropy",
-        "clip_frac",
-        "ve",
-        "ve_t<200",
-        "ve_t>=200",
+        "sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200",
         "ve_by_kernel",
     } <= set(lines[0])
     assert lines[-1]["stage"] == "rl"
@@ -1308,18 +1271,8 @@ def test_tiny_rl_run(sft_run):
         assert torch.equal(w, ck["model"][name]) == name.startswith("encoder."), name
     d = L.main(
         [
-            "--stage",
-            "rl",
-            "--out",
-            out,
-            "--episodes",
-            "16",
-            "--eval-episodes",
-            "1",
-            "--kernel",
-            "distance",
-            "--ranks",
-            "1",
+            "--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "1", "--kernel",
+            "distance", "--ranks", "1",
         ]
     )
     assert (
@@ -1391,11 +1344,7 @@ def _hapo_update():
     )
     A = L.hapo_advantages([t["rewards"] for t in trajs], [t["seed"] for t in trajs], 16)[0]
     stats = L.ppo_update(
-        pol,
-        ref,
-        opt,
-        trajs,
-        A,
+        pol, ref, opt, trajs, A,
         np.random.default_rng(0).permutation(16),
         torch.Generator().manual_seed(0),
     )
@@ -1540,7 +1489,8 @@ def test_ctrl_c_saves_a_loadable_checkpoint(sft_run, tmp_path, stage, ranks):
     unit = "step" if stage == "sft" else "update"
     assert p.returncode == 1 and f"interrupted at {unit} " in err, err
     k = int(err.split(f"interrupted at {unit} ")[1].split(":")[0])
-    name = "sft.pt" if stage == "sft" else "rl-timestep-s30.pt"
+    name = "sft.pt" if stage == "sft" else "rl-timestep-s30-seed3.pt"     # TINY's --seed 3
+    assert err.strip().endswith(f"checkpoint saved to {tmp_path / name}")
     _, ck = L.load_checkpoint(str(tmp_path / name), torch.device("cpu"), "")
     assert ck[unit] == k >= 1
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
@@ -1562,32 +1512,32 @@ def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsy
     assert line["mean"]["bins"][">200"]["spl"] == pytest.approx(np.mean(far))
 
 
-def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path):
+def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypatch):
     """--eval-every 1 over two updates: the held-out table after update 1 is the final table of a
     run of one update (the first update is the same in both)."""
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("sft.pt",))
-    rl = ["--stage", "rl", "--out", str(tmp_path), "--eval-episodes", "3", "--ranks", "1"]
+    monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts: a quick test
+    rl = TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1"]
     two = L.main(rl + ["--episodes", "32", "--eval-every", "1"])
     with open(tmp_path / "rl-timestep-s30.jsonl") as f:
         assert [r["eval"] for r in map(json.loads, f) if "eval" in r] == two["evals"]
-    one = L.main(rl + ["--episodes", "16"])
+    one = L.main(rl)
     assert [e["update"] for e in two["evals"]] == [1]
     assert {k: v for k, v in two["evals"][0].items() if k != "update"} == one["after"]
 
 
-def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path):
+def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path, monkeypatch):
     """--reward sparse (the REINFORCE++ row): each rollout's return is its success, 1 or 0."""
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("sft.pt",))
-    s = L.main(["--stage", "rl", "--out", str(tmp_path), "--episodes", "32", "--eval-episodes", "1",
-                "--kernel", "constant", "--reward", "sparse", "--ranks", "1"])
+    monkeypatch.setattr(L, "RL_STEPS", 40)
+    s = L.main(TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1", "--kernel", "constant",
+                          "--reward", "sparse"])
     assert s["row"] == "REINFORCE++ (sparse)" and s["reward"] == "sparse"
     with open(tmp_path / "rl-constant-sparse.jsonl") as f:
-        ups = [r for r in map(json.loads, f) if "update" in r]
-    assert len(ups) == 2
-    for r in ups:
-        assert r["ret"] == pytest.approx(r["sr"] / 100)   # the mean return is the success rate
+        [update] = [r for r in map(json.loads, f) if "update" in r]
+    assert update["ret"] == pytest.approx(update["sr"] / 100)  # the mean return is the SR
 
 
 def _bootstrap_reference(a, b, rng, n):
@@ -1612,10 +1562,15 @@ def test_paired_bootstrap_interval():
     assert mean == pytest.approx((a.astype(float) - b).mean())
     ref_lo, ref_hi = _bootstrap_reference(a.astype(float), b.astype(float), rng, 2000)
     assert lo == pytest.approx(ref_lo, abs=0.01) and hi == pytest.approx(ref_hi, abs=0.01)
-    assert 0 < lo < mean < hi                                # paired: the shared part cancels
-    assert hi - lo < 0.05                                    # unpaired, about 0.08
-    same = L.paired_difference(a, a, rng)
-    assert same == (0.0, 0.0, 0.0)
+    assert 0 < lo < mean < hi
+    assert L.paired_difference(a, a, rng) == (0.0, 0.0, 0.0)
+    # paired, the part both rows share cancels: narrower than resampling each row on its own
+    a, b = a[:1, :1], b[:1, :1]
+    _, lo, hi = L.paired_difference(a, b, rng)
+    def resample(x):
+        return x[0, 0, rng.integers(200, size=200)].mean()
+    unpaired = [resample(a) - resample(b) for _ in range(2000)]
+    assert hi - lo < 0.5 * np.diff(np.percentile(unpaired, [2.5, 97.5]))[0]
 
 
 def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
@@ -1624,7 +1579,8 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("sft.pt",))
     monkeypatch.setattr(L, "TABLE_RUNS", (("timestep", "dense"), ("constant", "dense")))
-    argv = ["--stage", "table", "--out", str(tmp_path), "--episodes", "16", "--eval-episodes", "2",
+    monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts: a quick test
+    argv = ["--stage", "table", "--out", str(tmp_path), "--episodes", "16", "--eval-episodes", "1",
             "--eval-seeds", "2", "--train-seeds", "1", "--ranks", "1"]
     first = L.main(argv)
     assert list(first["rows"]) == ["No Training", "SFT", "HAPO (sigma=30)", "HAPO (sigma=inf)"]
