@@ -1577,6 +1577,7 @@ def stage_sft(cfg, device):
     encoder, pretrained = pretrain_encoder(cfg, device)
     policy = fresh_policy(cfg, device, encoder)
     broadcast_weights(policy)                          # every rank starts from rank 0's weights
+    start = digest(policy.state_dict())                # recorded: where training began
     demos = attach_features(policy, demos, cfg.delta)
     describe(policy, demos, cfg.delta)
     ck_path = os.path.join(cfg.out, "sft.pt")
@@ -1601,12 +1602,20 @@ def stage_sft(cfg, device):
                                       lr=sched.get_last_lr()[0]))
             progress.update(step, loss=np.mean(losses[-20:]))
     except KeyboardInterrupt:
-        save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
+        save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step, start=start,
+                        interrupted=True)
         sys.exit(f"\ninterrupted at step {step}: checkpoint saved to {ck_path}")
-    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step)
+    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step, start=start)
     trained = evaluate(policy, cfg, "sft")
     check = instruction_check(policy, cfg, min(30, cfg.demos))
     return report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics)
+
+
+def outcome_rewards(trajectory):
+    """The REINFORCE++ row's sparse reward: 1 at the last step of a success, 0 everywhere else."""
+    rewards = np.zeros(len(trajectory["actions"]))
+    rewards[-1] = float(trajectory["success"])
+    return rewards
 
 
 def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
@@ -1625,8 +1634,8 @@ def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
     trajs = gather_ranks(trajs)
     seconds = time.time() - t0
     for tr in trajs:
-        if cfg.reward == "sparse":  # the REINFORCE++ row's reward: 1/0 success, at the end
-            tr["rewards"] = np.r_[np.zeros(len(tr["actions"]) - 1), float(tr["success"])]
+        if cfg.reward == "sparse":
+            tr["rewards"] = outcome_rewards(tr)
         buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
     rewards, groups, dists = zip(*buffer)
     est = hapo_advantages(rewards, groups, len(trajs), dists=dists, **estimator(cfg))
@@ -1643,6 +1652,7 @@ def stage_rl(cfg, device):
     make_sft = f"python longnav.py --stage sft --out {cfg.out}"
     policy, _ = load_checkpoint(os.path.join(cfg.out, "sft.pt"), device, make_sft)
     ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT policy
+    start = digest(policy.state_dict())                # recorded: where training began
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
     name = run_name(cfg)
     ck_path = os.path.join(cfg.out, name + ".pt")
@@ -1670,9 +1680,10 @@ def stage_rl(cfg, device):
                 evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
                 log_metrics(metrics, dict(eval=evals[-1]))
     except KeyboardInterrupt:
-        save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
+        save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u, start=start,
+                        interrupted=True)
         sys.exit(f"\ninterrupted at update {u}: checkpoint saved to {ck_path}")
-    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u)
+    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u, start=start)
     after = evaluate(policy, cfg, name)
     return report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics)
 
@@ -1839,7 +1850,9 @@ def launch(fn, n, *args, device=torch.device("cpu")):
         while not q.empty():
             r, ok, value = q.get()
             done[r] = (ok, value)
-        return sorted((r, v) for r, (ok, v) in done.items() if not ok)
+        # failures in the order they came: the first is the cause, the rest (a peer gone from a
+        # collective) its echoes
+        return [(r, v) for r, (ok, v) in done.items() if not ok]
     try:
         while len(done) < n and not failed:
             failed = drain()
@@ -1853,7 +1866,7 @@ def launch(fn, n, *args, device=torch.device("cpu")):
             p.terminate()
         for p in procs:
             p.join(30)
-        failed = drain() or [(0, "\ninterrupted")]
+        failed = sorted(drain()) or [(0, "\ninterrupted")]  # rank 0's notice: it saved
     for p in procs:  # after a failure the rest stop at once: checkpoints are whole or not written
         if failed:
             p.kill()
@@ -2316,23 +2329,26 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
 # One evaluation's SR moves by about 3 points with its sampling seed alone, and one RL run by more
 # with its training seed: a checkpoint is scored over evaluation seeds 0..N-1, and each RL row of
 # the paper's table is trained over several training seeds, all from the one SFT checkpoint.
-TABLE_RUNS = (("timestep", "dense"), ("constant", "dense"),     # the two the headline compares,
-              ("constant", "sparse"), ("trajectory", "dense"),  # then REINFORCE++, per-trajectory
-              ("distance", "dense"))                            # and the distance feature
-RUN_OPTIONS = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every", "checkpoint",
-               "eval_seeds", "train_seeds")  # how a run runs, not what it trains
+# The RL rows, (kernel, reward): first the two the headline compares, sigma = 30 and sigma = inf,
+# then REINFORCE++, the per-trajectory kernel and the distance feature.
+TABLE_RUNS = (("timestep", "dense"), ("constant", "dense"), ("constant", "sparse"),
+              ("trajectory", "dense"), ("distance", "dense"))
+# Options that say how a run runs, not what it trains (evaluation and ranks leave the weights as
+# they are: sampling is keyed by episode, and the ranks' summed gradients are one process's).
+NOT_TRAINING = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every", "checkpoint",
+                "eval_seeds", "train_seeds")
 
 
-def spread(summaries):
+def mean_and_std(summaries):
     """The mean and the standard deviation (n - 1; 0 for one) of summarize's figures, field by
     field."""
-    def over(ms, f):
-        return {k: over([m[k] for m in ms], f) if isinstance(ms[0][k], dict)
-                else f([m[k] for m in ms]) for k in ms[0]}
+    def each(ms, stat):  # stat of every number in summarize's nested dicts
+        return {k: each([m[k] for m in ms], stat) if isinstance(ms[0][k], dict)
+                else stat([m[k] for m in ms]) for k in ms[0]}
 
     def std(x):
         return float(np.std(x, ddof=1)) if len(x) > 1 else 0.0
-    return over(summaries, lambda x: float(np.mean(x))), over(summaries, std)
+    return each(summaries, lambda x: float(np.mean(x))), each(summaries, std)
 
 
 def evaluated(policy, stem, cfg):
@@ -2340,24 +2356,26 @@ def evaluated(policy, stem, cfg):
     mean and spread, and each episode's success and SPL (for paired comparisons). Recorded in
     stem.eval.json; a record of these weights, episodes and seeds is read back, not redone."""
     path = stem + ".eval.json"
-    sign = dict(weights=digest(policy.state_dict()), episodes=cfg.eval_episodes,
-                eval_seeds=list(range(cfg.eval_seeds)), delta=cfg.delta)
+    identity = dict(weights=digest(policy.state_dict()), episodes=cfg.eval_episodes,
+                    eval_seeds=list(range(cfg.eval_seeds)), delta=cfg.delta)
     with contextlib.suppress(OSError, ValueError):
         with open(path) as f:
             rec = json.load(f)
-        if {k: rec.get(k) for k in sign} == sign:
+        if {k: rec.get(k) for k in identity} == identity:
             print(f"evaluation of {os.path.basename(stem)} read from {path}")
             return rec
     seeds = []
-    per_episode = []
-    for k in sign["eval_seeds"]:
+    per_episode = []  # in episode order, the same episodes for every seed and checkpoint
+    for k in identity["eval_seeds"]:
         eps = held_out(policy, dataclasses.replace(cfg, seed=k), f"{os.path.basename(stem)} {k}")
         seeds.append(summarize(eps))
         per_episode.append(dict(success=[bool(e["success"]) for e in eps],
-                                spl=[float(e["spl"]) for e in eps]))
-    mean, std = spread(seeds)
-    rec = dict(sign, checkpoint=stem, seeds=seeds, mean=mean, std=std, per_episode=per_episode,
-               oracle=[int(e["oracle"]) for e in eps])
+                                spl=[float(e["spl"]) for e in eps],
+                                steps=[int(e["steps"]) for e in eps]))
+    oracle = [int(e["oracle"]) for e in eps]
+    mean, std = mean_and_std(seeds)
+    rec = dict(identity, checkpoint=stem, seeds=seeds, mean=mean, std=std,
+               per_episode=per_episode, oracle=oracle)
     save_atomic(path, lambda f: f.write(json.dumps(rec).encode()))
     return rec
 
@@ -2383,15 +2401,17 @@ def stage_eval(cfg, device):
                                mean=rec["mean"], std=rec["std"]))
 
 
-def trained(path, cfg):
-    """Does path hold the whole run cfg asks for (every update, the same training options)?"""
+def run_is_complete(path, cfg, start):
+    """Does path hold the whole run cfg asks for: every update, not interrupted, begun from the
+    weights whose digest is start, with the same training options?"""
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # absent, torn or foreign: train it
         return False
-    mine = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_OPTIONS}
+    mine = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in NOT_TRAINING}
     theirs = {k: ck.get("config", {}).get(k) for k in mine}
-    return ck.get("update") == cfg.episodes // ROLLOUT_BATCH and mine == theirs
+    whole = ck.get("update") == cfg.episodes // ROLLOUT_BATCH and not ck.get("interrupted")
+    return whole and ck.get("start") == start and mine == theirs
 
 
 def run_seconds(stem):
@@ -2410,31 +2430,37 @@ def paired_difference(a, b, rng, n=2000):
     alike for both rows."""
     d = np.asarray(a, float) - np.asarray(b, float)
     K, S, E = d.shape
-    k = rng.integers(K, size=(n, K, 1, 1))
-    s = rng.integers(S, size=(n, 1, S, 1))
-    e = rng.integers(E, size=(n, 1, 1, E))
-    boots = d[k, s, e].mean((1, 2, 3))
+
+    def counts(m):  # how often each of m items is drawn in each of n resamples of m
+        return np.stack([np.bincount(rng.integers(m, size=m), minlength=m) for _ in range(n)])
+    # a resample's mean: every cell weighted by how often its seed, seed and episode were drawn
+    boots = np.einsum("nk,ns,ne,kse->n", counts(K), counts(S), counts(E), d, optimize=True)
+    boots /= K * S * E
     lo, hi = np.percentile(boots, [2.5, 97.5])
     return float(d.mean()), float(lo), float(hi)
 
 
 def table_markdown(rows, paired, cfg):
     """The paper's multi-turn table as Markdown: per row mean +- standard deviation over its
-    training seeds (of each run's mean over the evaluation seeds), then the paired differences."""
+    training seeds of each run's mean over the evaluation seeds (a row of one run: over its
+    evaluation seeds, as the "+- over" column says), then the paired differences."""
     def cell(m, s, key):
         return f"{m[key]:.1f} ± {s[key]:.1f}"
     lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}), "
-             f"evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± standard deviation "
-             f"over the training seeds (one checkpoint: over the evaluation seeds).", "",
-             "| row | runs | SR | SPL | <50 SR / SPL | 50-200 SR / SPL | >200 SR / SPL | "
-             "train min |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± standard "
+             f"deviation.", "",
+             "| row | runs | ± over | SR | SPL | <50 SR / SPL | 50-200 SR / SPL | >200 SR / SPL "
+             "| run min |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for label, r in rows.items():
         m, s = r["mean"], r["std"]
+        over = "training seeds" if r["runs"] > 1 else "evaluation seeds"
         bins = [f"{cell(m['bins'][b], s['bins'][b], 'sr')} / "
                 f"{cell(m['bins'][b], s['bins'][b], 'spl')}" for b in BINS]
         minutes = f"{np.mean(r['seconds']) / 60:.1f}" if r["seconds"] else "-"
-        lines.append(f"| {label} | {r['runs']} | {cell(m, s, 'sr')} | {cell(m, s, 'spl')} | "
-                     + " | ".join(bins) + f" | {minutes} |")
+        lines.append(f"| {label} | {r['runs']} | {over} | {cell(m, s, 'sr')} | "
+                     f"{cell(m, s, 'spl')} | " + " | ".join(bins) + f" | {minutes} |")
+    lines += ["", "run min: the wall time of the row's `--stage rl` runs (their two evaluations "
+              "included), in minutes."]
     lines += ["", "Paired differences (points; bootstrap 95 % interval over training seeds, "
               "evaluation seeds and episodes):", "",
               "| comparison | paired runs | SR | SPL | SR >200 |",
@@ -2446,22 +2472,31 @@ def table_markdown(rows, paired, cfg):
     return "\n".join(lines) + "\n"
 
 
+def per_episode(records, column, pick):
+    """One row's per-episode figures (success or spl) as (runs, evaluation seeds, episodes), the
+    episodes `pick` selects."""
+    return np.array([[ep[column] for ep in r["per_episode"]] for r in records])[..., pick]
+
+
 def table_figures(records, seconds, cfg):
     """Each row's mean and spread over its runs (one run: over its evaluation seeds), and the
     paired differences the paper's claims compare: sigma = 30 minus sigma = inf and minus the
-    per-trajectory kernel, on the training seeds both have."""
+    per-trajectory kernel, on the training seeds both have (records hold a row's runs in training
+    seed order, so the first n of two rows are seeds 0..n-1 of both)."""
     rows = {}
     for label, recs in records.items():
         if len(recs) > 1:
-            mean, std = spread([r["mean"] for r in recs])
+            mean, std = mean_and_std([r["mean"] for r in recs])
         else:
             mean, std = recs[0]["mean"], recs[0]["std"]
         known = [x for x in seconds.get(label, []) if x is not None]
         rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=known)
     paired = {}
     rng = np.random.default_rng(cfg.seed)
-    ours = row_label(dataclasses.replace(cfg, kernel="timestep", reward="dense"))
-    for other in ("HAPO (sigma=inf)", "HAPO (per-traj)"):
+    def label(kernel):
+        return row_label(dataclasses.replace(cfg, kernel=kernel, reward="dense"))
+    ours = label("timestep")
+    for other in (label("constant"), label("trajectory")):
         n = min(len(records.get(ours, [])), len(records.get(other, [])))
         if n == 0:
             continue
@@ -2469,10 +2504,9 @@ def table_figures(records, seconds, cfg):
         p = dict(runs=n)
         for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
                                  ("sr>200", "success", far)):
-            a, b = (np.array([[ep[column] for ep in r["per_episode"]] for r in records[row][:n]])
-                    for row in (ours, other))
-            diff = paired_difference(a[..., pick], b[..., pick], rng) if a[..., pick].size else None
-            p[key] = [100 * x for x in diff] if diff else None
+            a = per_episode(records[ours][:n], column, pick)
+            b = per_episode(records[other][:n], column, pick)
+            p[key] = [100 * x for x in paired_difference(a, b, rng)] if a.size else None
         paired[f"{ours} - {other}"] = p
     return rows, paired
 
@@ -2486,8 +2520,15 @@ def stage_table(cfg, device):
     t0 = time.time()
     sft_path = os.path.join(cfg.out, "sft.pt")
     path = os.path.join(cfg.out, "table.md")
-    sft, ck = load_checkpoint(sft_path, device, f"python longnav.py --stage sft --out {cfg.out}")
+    make_sft = f"python longnav.py --stage sft --out {cfg.out}"
+    sft, ck = load_checkpoint(sft_path, device, make_sft)
+    if ck.get("interrupted"):
+        sys.exit(f"error: {sft_path} is from an interrupted run; finish it first: {make_sft}")
     untrained = fresh_policy(Config(**ck["config"]), device, sft.encoder)
+    if digest(untrained.state_dict()) != ck.get("start"):
+        sys.exit(f"error: the untrained policy {sft_path} began from cannot be rebuilt (made by "
+                 f"other code or options); make it anew: {make_sft}")
+    start = digest(sft.state_dict())                  # where every RL run begins
     records = {"No Training": [evaluated(untrained, os.path.join(cfg.out, "untrained"), cfg)],
                "SFT": [evaluated(sft, sft_path[:-3], cfg)]}
     seconds = {}  # each RL row's runs' wall times, from their metrics files
@@ -2504,7 +2545,7 @@ def stage_table(cfg, device):
         c = dataclasses.replace(cfg, stage="rl", seed=k, kernel=kernel, reward=reward)
         stem = os.path.join(cfg.out, run_name(c))
         print(f"[table] run {i + 1}/{len(runs)}: {row_label(c)}, training seed {k}", flush=True)
-        if not trained(stem + ".pt", c):
+        if not run_is_complete(stem + ".pt", c, start):
             stage_rl(c, device)
         seconds.setdefault(row_label(c), []).append(run_seconds(stem))
         policy = load_checkpoint(stem + ".pt", device, "")[0]

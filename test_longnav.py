@@ -1097,24 +1097,32 @@ def test_the_dual_clip_and_clipcov_together():
         loss, grad, _ = _single(ratio, a)
         assert loss == pytest.approx(-a * ratio, abs=1e-6)
         assert grad == pytest.approx(_one_step_grad(ratio, a), rel=1e-5) and grad > 0
-    # two steps: 0 dual-capped (A < 0, rho 5), 1 clipped by the upper bound (A > 0, rho 1.5); both
-    # have covariance 2 (in ClipCov's (1, 5)), so step 0 is the one candidate
-    logits = torch.log(torch.tensor([[0.1, 0.3, 0.3, 0.3], [0.7, 0.1, 0.1, 0.1]]))
+    # three steps: 0 dual-capped (A < 0, rho 5), 1 clipped by the upper bound (A > 0, rho 1.5),
+    # 2 unclipped (rho 1); 0 and 1 have covariance 1.9 (in ClipCov's (1, 5)), 2 near 0, so step 0
+    # is the one candidate
+    logits = torch.log(torch.tensor([[0.1, 0.3, 0.3, 0.3], [0.7, 0.1, 0.1, 0.1],
+                                     [0.25, 0.25, 0.25, 0.25]]))
     logits.requires_grad_(True)
-    actions = torch.tensor([0, 0])
+    actions = torch.tensor([0, 0, 0])
     logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
-    old = logp - torch.log(torch.tensor([5.0, 1.5]))
-    adv = torch.tensor([-2.0, 2.0])
+    old = logp - torch.log(torch.tensor([5.0, 1.5, 1.0]))
+    adv = torch.tensor([-2.0, 2.0, 0.1])
     ref = torch.log_softmax(logits, -1).detach()
     pg, kl, steps = L.ppo_terms(logits, actions, old, adv, ref)
-    assert steps[:, 2].tolist() == [0.0, 1.0]                       # step 0 is not PPO-clipped
+    assert steps[:, 2].tolist() == [0.0, 1.0, 0.0]                # step 0 is not PPO-clipped
     frozen = L.clipcov(steps, torch.Generator().manual_seed(0), ratio=0.5)
-    assert frozen.tolist() == [True, False]                        # ... so ClipCov may choose it
-    weight = torch.full((2,), 0.5)
-    grads = [torch.autograd.grad(L.ppo_loss(pg, kl, weight, f), logits, retain_graph=True)[0]
-             for f in (frozen, torch.zeros(2, dtype=torch.bool))]
-    assert pg[0].item() == pytest.approx(6.0)                      # -3 A: the dual cap
-    torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=0)  # freezing it changes nothing
+    assert frozen.tolist() == [True, False, False]                # ... so ClipCov may choose it
+    assert pg[0].item() == pytest.approx(6.0)                     # -3 A: the dual cap ...
+    (g0,) = torch.autograd.grad(pg[0], logits, retain_graph=True)
+    assert torch.count_nonzero(g0) == 0                            # ... whose gradient is none
+    weight = torch.full((3,), 1 / 3)
+
+    def grad(mask):
+        loss = L.ppo_loss(pg, kl, weight, torch.tensor(mask))
+        return torch.autograd.grad(loss, logits, retain_graph=True)[0]
+    none = grad([False, False, False])
+    torch.testing.assert_close(grad([True, False, False]), none, rtol=0, atol=0)  # no change
+    assert not torch.allclose(grad([False, False, True]), none)   # freezing step 2 would change
 
 
 def test_kl_is_the_full_kl_over_the_four_actions():
@@ -1266,8 +1274,10 @@ def test_tiny_rl_run(sft_run, rl_run):
     ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
     policy = L.Policy()
     policy.load_state_dict(ck["model"])
-    start = L.fresh_policy(L.parse_args(TINY), torch.device("cpu"), policy.encoder)  # as stage_sft
-    for name, w in start.state_dict().items():                        # ... while the rest learned
+    # the untrained policy, seeded as stage_sft seeds it, is the one imitation began from ...
+    start = L.fresh_policy(L.parse_args(TINY), torch.device("cpu"), policy.encoder)
+    assert L.digest(start.state_dict()) == ck["start"]
+    for name, w in start.state_dict().items():  # ... and all but the frozen encoder learned
         assert torch.equal(w, ck["model"][name]) == name.startswith("encoder."), name
     d = L.main(
         [
@@ -1492,7 +1502,7 @@ def test_ctrl_c_saves_a_loadable_checkpoint(sft_run, tmp_path, stage, ranks):
     name = "sft.pt" if stage == "sft" else "rl-timestep-s30-seed3.pt"     # TINY's --seed 3
     assert err.strip().endswith(f"checkpoint saved to {tmp_path / name}")
     _, ck = L.load_checkpoint(str(tmp_path / name), torch.device("cpu"), "")
-    assert ck[unit] == k >= 1
+    assert ck[unit] == k >= 1 and ck["interrupted"]
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
 
 
@@ -1510,6 +1520,12 @@ def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsy
     assert line["std"]["sr"] == pytest.approx(np.std(sr, ddof=1))
     far = [m["bins"][">200"]["spl"] for m in line["seeds"]]
     assert line["mean"]["bins"][">200"]["spl"] == pytest.approx(np.mean(far))
+    with open(os.path.join(out, "sft.eval.json")) as f:        # beside the checkpoint
+        rec = json.load(f)
+    policy = L.load_checkpoint(os.path.join(out, "sft.pt"), torch.device("cpu"), "")[0]
+    for k in (0, 3):                                            # the episodes, rolled out here
+        eps = L.rollout(policy, range(4), [(k, s) for s in range(4)], L.EVAL_STEPS, 0.995)
+        assert rec["per_episode"][k]["steps"] == [int(e["steps"]) for e in eps]
 
 
 def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypatch):
@@ -1519,12 +1535,24 @@ def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypa
     _copy_caches(out, tmp_path, ("sft.pt",))
     monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts: a quick test
     rl = TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1"]
+    def first_update():
+        with open(tmp_path / "rl-timestep-s30.jsonl") as f:
+            recs = [json.loads(x) for x in f]
+        return recs, {k: v for k, v in recs[0].items() if k not in ("seconds", "rollout_share")}
     two = L.main(rl + ["--episodes", "32", "--eval-every", "1"])
-    with open(tmp_path / "rl-timestep-s30.jsonl") as f:
-        assert [r["eval"] for r in map(json.loads, f) if "eval" in r] == two["evals"]
+    recs, update = first_update()
+    assert [r["eval"] for r in recs if "eval" in r] == two["evals"]
     one = L.main(rl)
+    assert first_update()[1] == update                       # the same first update ...
     assert [e["update"] for e in two["evals"]] == [1]
     assert {k: v for k, v in two["evals"][0].items() if k != "update"} == one["after"]
+
+
+def test_outcome_rewards_are_one_at_the_end_of_a_success():
+    for success, last in ((True, 1.0), (False, 0.0)):
+        r = L.outcome_rewards(dict(actions=np.ones(7, int), success=success))
+        assert r.tolist() == [0.0] * 6 + [last]
+    assert L.outcome_rewards(dict(actions=np.ones(1, int), success=True)).tolist() == [1.0]
 
 
 def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path, monkeypatch):
@@ -1556,7 +1584,8 @@ def _bootstrap_reference(a, b, rng, n):
 def test_paired_bootstrap_interval():
     rng = np.random.default_rng(0)
     hard = rng.random((2, 3, 200)) < 0.5                    # what both rows share per episode
-    a = hard | (rng.random(hard.shape) < 0.1)
+    gain = np.array([0.02, 0.25])[:, None, None]            # a's gain differs by training seed
+    a = hard | (rng.random(hard.shape) < gain)
     b = hard.copy()
     mean, lo, hi = L.paired_difference(a, b, np.random.default_rng(1), n=4000)
     assert mean == pytest.approx((a.astype(float) - b).mean())
@@ -1597,11 +1626,13 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
     assert calls == [] and (tmp_path / "table.md").read_text() == table
     assert again["rows"] == first["rows"]
     ck = torch.load(tmp_path / "rl-constant.pt", weights_only=True)
-    ck["update"] = 0                                         # as a run interrupted at its start
+    ck["interrupted"] = True                                 # cut off in its last update
     torch.save(ck, tmp_path / "rl-constant.pt")
     (tmp_path / "rl-constant.eval.json").unlink()
     third = L.main(argv)
     assert [(c.kernel, c.seed) for c in calls] == [("constant", 0)]
+    with open(tmp_path / "rl-constant.eval.json") as f:       # trained anew: the same episodes
+        assert json.load(f)["per_episode"] == rec["per_episode"]
     figures = [{k: (r["mean"], r["std"]) for k, r in x["rows"].items()} for x in (first, third)]
     assert figures[0] == figures[1]                          # the same seed: the same run
 
