@@ -2480,9 +2480,9 @@ def per_episode(records, column, pick):
 
 def table_figures(records, seconds, cfg):
     """Each row's mean and spread over its runs (one run: over its evaluation seeds), and the
-    paired differences the paper's claims compare: sigma = 30 minus sigma = inf and minus the
-    per-trajectory kernel, on the training seeds both have (records hold a row's runs in training
-    seed order, so the first n of two rows are seeds 0..n-1 of both)."""
+    paired differences the paper's claims compare: sigma = 30 minus SFT (every run against the one
+    checkpoint it began from), minus sigma = inf and minus the per-trajectory kernel (on the
+    training seeds both have: records hold a row's runs in training seed order)."""
     rows = {}
     for label, recs in records.items():
         if len(recs) > 1:
@@ -2496,8 +2496,11 @@ def table_figures(records, seconds, cfg):
     def label(kernel):
         return row_label(dataclasses.replace(cfg, kernel=kernel, reward="dense"))
     ours = label("timestep")
-    for other in (label("constant"), label("trajectory")):
-        n = min(len(records.get(ours, [])), len(records.get(other, [])))
+    for other in ("SFT", label("constant"), label("trajectory")):
+        theirs = records.get(other, [])
+        if other == "SFT":  # one start for every run
+            theirs = theirs * len(records.get(ours, []))
+        n = min(len(records.get(ours, [])), len(theirs))
         if n == 0:
             continue
         far = np.array(records[ours][0]["oracle"]) > 200
@@ -2505,7 +2508,7 @@ def table_figures(records, seconds, cfg):
         for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
                                  ("sr>200", "success", far)):
             a = per_episode(records[ours][:n], column, pick)
-            b = per_episode(records[other][:n], column, pick)
+            b = per_episode(theirs[:n], column, pick)
             p[key] = [100 * x for x in paired_difference(a, b, rng)] if a.size else None
         paired[f"{ours} - {other}"] = p
     return rows, paired

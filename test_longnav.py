@@ -1617,7 +1617,7 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
         rec = json.load(f)
     sr = [100 * np.mean(e["success"]) for e in rec["per_episode"]]
     assert first["rows"]["HAPO (sigma=inf)"]["mean"]["sr"] == pytest.approx(np.mean(sr))
-    assert list(first["paired"]) == ["HAPO (sigma=30) - HAPO (sigma=inf)"]
+    assert list(first["paired"]) == ["HAPO (sigma=30) - SFT", "HAPO (sigma=30) - HAPO (sigma=inf)"]
     table = (tmp_path / "table.md").read_text()
     calls = []
     real = L.stage_rl
