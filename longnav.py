@@ -1782,6 +1782,10 @@ def shared(fn, items, label, unit, everywhere=True, **show):
 
 
 def _interrupt(signum, frame):
+    # once: a second Ctrl-C (a terminal's, or `timeout`'s to the process group) must not cut the
+    # saving short with a traceback and a torn temporary file
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
