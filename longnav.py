@@ -2545,7 +2545,7 @@ def stage_table(cfg, device):
         md = table_markdown(rows, paired, cfg)
         save_atomic(path, lambda f: f.write(md.encode()))
         return rows, paired, md
-    write()
+    rows, paired, md = write()
     head, rest = TABLE_RUNS[:2], TABLE_RUNS[2:]  # the headline's rows get their seeds first
     runs = [(r, k) for group in (head, rest) for k in range(cfg.train_seeds) for r in group]
     for i, ((kernel, reward), k) in enumerate(runs):
@@ -2557,8 +2557,7 @@ def stage_table(cfg, device):
         seconds.setdefault(row_label(c), []).append(run_seconds(stem))
         policy = load_checkpoint(stem + ".pt", device, "")[0]
         records.setdefault(row_label(c), []).append(evaluated(policy, stem, cfg))
-        write()
-    rows, paired, md = write()
+        rows, paired, md = write()
     print("\n" + md + f"table: {path}")
     return finish("table", dict(rows=rows, paired=paired, table=path,
                                 seconds=round(time.time() - t0, 1)))
