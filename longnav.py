@@ -1583,7 +1583,7 @@ def stage_sft(cfg, device):
     ck_path = os.path.join(cfg.out, "sft.pt")
     metrics = os.path.join(cfg.out, "sft.jsonl")
     log_metrics(metrics, None, "w")  # a fresh file
-    untrained = evaluate(policy, cfg, "untrained")
+    untrained = scored(policy, os.path.join(cfg.out, "untrained"), cfg)
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.sft_steps)  # to 0
     lengths = [len(d["actions"]) for d in demos]
@@ -1606,7 +1606,7 @@ def stage_sft(cfg, device):
                         interrupted=True)
         sys.exit(f"\ninterrupted at step {step}: checkpoint saved to {ck_path}")
     save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step, start=start)
-    trained = evaluate(policy, cfg, "sft")
+    trained = scored(policy, ck_path[:-3], cfg)
     check = instruction_check(policy, cfg, min(30, cfg.demos))
     return report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics)
 
@@ -1659,7 +1659,7 @@ def stage_rl(cfg, device):
     metrics = os.path.join(cfg.out, name + ".jsonl")
     log_metrics(metrics, None, "w")  # a fresh file
     t0 = time.time()
-    before = evaluate(policy, cfg, "sft")
+    before = scored(policy, os.path.join(cfg.out, "sft"), cfg)
     rng = np.random.default_rng(cfg.seed + 1)         # alike on every rank
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     buffer = deque(maxlen=BUFFER)
@@ -1684,7 +1684,7 @@ def stage_rl(cfg, device):
                         interrupted=True)
         sys.exit(f"\ninterrupted at update {u}: checkpoint saved to {ck_path}")
     save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u, start=start)
-    after = evaluate(policy, cfg, name)
+    after = scored(policy, ck_path[:-3], cfg)
     return report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics)
 
 
@@ -2355,33 +2355,47 @@ def mean_and_std(summaries):
     return each(summaries, lambda x: float(np.mean(x))), each(summaries, std)
 
 
-def evaluated(policy, stem, cfg):
-    """policy's held-out table under evaluation seeds 0..eval_seeds-1: each seed's summary, their
-    mean and spread, and each episode's success and SPL (for paired comparisons). Recorded in
-    stem.eval.json; a record of these weights, episodes and seeds is read back, not redone."""
+def evaluated(policy, stem, cfg, seeds=None):
+    """policy's held-out table under evaluation seeds `seeds` (default 0..eval_seeds-1): each
+    seed's summary, their mean and spread, and each episode's success, SPL and steps (for paired
+    comparisons). Recorded in stem.eval.json seed by seed: a seed these weights were already
+    scored under (the same episodes and delta) is read back, not redone."""
+    seeds = list(range(cfg.eval_seeds)) if seeds is None else seeds
     path = stem + ".eval.json"
     identity = dict(weights=digest(policy.state_dict()), episodes=cfg.eval_episodes,
-                    eval_seeds=list(range(cfg.eval_seeds)), delta=cfg.delta)
-    with contextlib.suppress(OSError, ValueError):
+                    delta=cfg.delta)
+    known, oracle = {}, None  # evaluation seed: (summary, per-episode figures)
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
         with open(path) as f:
             rec = json.load(f)
         if {k: rec.get(k) for k in identity} == identity:
-            print(f"evaluation of {os.path.basename(stem)} read from {path}")
-            return rec
-    seeds = []
-    per_episode = []  # in episode order, the same episodes for every seed and checkpoint
-    for k in identity["eval_seeds"]:
+            known = dict(zip(rec["eval_seeds"], zip(rec["seeds"], rec["per_episode"])))
+            oracle = rec["oracle"]
+    known, oracle = gather_ranks([(known, oracle)])[0]  # rank 0's reading: it alone writes
+    missing = [k for k in seeds if k not in known]
+    for k in missing:
         eps = held_out(policy, dataclasses.replace(cfg, seed=k), f"{os.path.basename(stem)} {k}")
-        seeds.append(summarize(eps))
-        per_episode.append(dict(success=[bool(e["success"]) for e in eps],
-                                spl=[float(e["spl"]) for e in eps],
-                                steps=[int(e["steps"]) for e in eps]))
-    oracle = [int(e["oracle"]) for e in eps]
-    mean, std = mean_and_std(seeds)
-    rec = dict(identity, checkpoint=stem, seeds=seeds, mean=mean, std=std,
-               per_episode=per_episode, oracle=oracle)
-    save_atomic(path, lambda f: f.write(json.dumps(rec).encode()))
-    return rec
+        known[k] = (summarize(eps), dict(success=[bool(e["success"]) for e in eps],
+                                         spl=[float(e["spl"]) for e in eps],
+                                         steps=[int(e["steps"]) for e in eps]))
+        oracle = [int(e["oracle"]) for e in eps]  # the same episodes for every seed
+
+    def record(ks):
+        mean, std = mean_and_std([known[k][0] for k in ks])
+        return dict(identity, checkpoint=stem, eval_seeds=ks, seeds=[known[k][0] for k in ks],
+                    mean=mean, std=std, per_episode=[known[k][1] for k in ks], oracle=oracle)
+    if missing:
+        every = record(sorted(known))
+        save_atomic(path, lambda f: f.write(json.dumps(every).encode()))
+    else:
+        print(f"evaluation of {os.path.basename(stem)} read from {path}")
+    return record(seeds)
+
+
+def scored(policy, stem, cfg):
+    """The held-out table under the run's own seed, recorded in stem.eval.json: --stage eval and
+    --stage table read it back instead of rolling it out again."""
+    return evaluated(policy, stem, cfg, [cfg.seed])["seeds"][0]
 
 
 def newest_checkpoint(out):

@@ -101,11 +101,11 @@ def test_same_seed_same_house_frames_rewards_and_demo():
 def test_agent_never_inside_a_wall_or_object():
     rng, worst, n = np.random.default_rng(1), np.inf, 0
     for seed in range(1_000_200, 1_000_212):
-        env = L.NavEnv(max_steps=10_000)
-        env.reset(seed)
+        house, *_, start, _ = L.episode(seed)
+        body = body_in(house, *start)                 # the physics alone: no camera frames
         for _ in range(300):
-            env.step(int(rng.choice([L.FORWARD, L.FORWARD, L.FORWARD, L.LEFT, L.RIGHT])))
-            worst = min(worst, clearance(env.house, [env.body.pos])[0])
+            body.act(int(rng.choice([L.FORWARD, L.FORWARD, L.FORWARD, L.LEFT, L.RIGHT])))
+            worst = min(worst, clearance(house, [body.pos])[0])
             n += 1
     assert n == 3600
     assert worst >= L.AGENT_R - 2e-3, f"agent {L.AGENT_R - worst:.4f} m inside a solid"
@@ -1611,7 +1611,15 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts: a quick test
     argv = ["--stage", "table", "--out", str(tmp_path), "--episodes", "16", "--eval-episodes", "1",
             "--eval-seeds", "2", "--train-seeds", "1", "--ranks", "1"]
+    rolled = []                                              # (checkpoint, evaluation seed)
+    real_held_out = L.held_out
+    monkeypatch.setattr(L, "held_out", lambda policy, cfg, label: rolled.append(label)
+                        or real_held_out(policy, cfg, label))
     first = L.main(argv)
+    # every checkpoint under each evaluation seed once: the RL stage's own evaluations (the SFT
+    # start's and the run's, under its training seed 0) are the table's, not rolled out again
+    runs = ("rl-timestep-s30", "rl-constant")
+    assert sorted(rolled) == sorted(f"{c} {k}" for c in ("untrained", "sft") + runs for k in (0, 1))
     assert list(first["rows"]) == ["No Training", "SFT", "HAPO (sigma=30)", "HAPO (sigma=inf)"]
     with open(tmp_path / "rl-constant.eval.json") as f:
         rec = json.load(f)
@@ -1622,8 +1630,9 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
     calls = []
     real = L.stage_rl
     monkeypatch.setattr(L, "stage_rl", lambda cfg, device: calls.append(cfg) or real(cfg, device))
+    rolled.clear()
     again = L.main(argv)
-    assert calls == [] and (tmp_path / "table.md").read_text() == table
+    assert calls == rolled == [] and (tmp_path / "table.md").read_text() == table
     assert again["rows"] == first["rows"]
     ck = torch.load(tmp_path / "rl-constant.pt", weights_only=True)
     ck["interrupted"] = True                                 # cut off in its last update
