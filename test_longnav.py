@@ -103,10 +103,12 @@ def test_agent_never_inside_a_wall_or_object():
     for seed in range(1_000_200, 1_000_212):
         house, *_, start, _ = L.episode(seed)
         body = body_in(house, *start)                 # the physics alone: no camera frames
+        walked = []
         for _ in range(300):
             body.act(int(rng.choice([L.FORWARD, L.FORWARD, L.FORWARD, L.LEFT, L.RIGHT])))
-            worst = min(worst, clearance(house, [body.pos])[0])
-            n += 1
+            walked.append(body.pos)
+        worst = min(worst, clearance(house, walked).min())
+        n += len(walked)
     assert n == 3600
     assert worst >= L.AGENT_R - 2e-3, f"agent {L.AGENT_R - worst:.4f} m inside a solid"
 
@@ -430,8 +432,13 @@ def test_camera_wall_colour_and_slice_height_shrink_with_distance():
 
 
 # ------------------------------------------------------------ demonstrator, horizons
-def test_demonstrator_succeeds_within_the_budget():
-    demos = [L.demonstrate(s) for s in range(1_000_300, 1_000_340)]
+@pytest.fixture(scope="module")
+def demos():
+    """40 demonstrations in training houses, for the tests that only read them."""
+    return [L.demonstrate(s) for s in range(1_000_300, 1_000_340)]
+
+
+def test_demonstrator_succeeds_within_the_budget(demos):
     assert np.mean([d["success"] for d in demos]) >= 0.95
     assert all(len(d["frames"]) == len(d["actions"]) <= L.EVAL_STEPS for d in demos)
 
@@ -493,12 +500,11 @@ def test_demonstrator_walks_up_to_other_objects_without_stopping(monkeypatch):
     assert checked >= 1.8 * _close_visits(seeds) > 0
 
 
-def test_grounding_label_is_the_target_colour_in_the_frame():
+def test_grounding_label_is_the_target_colour_in_the_frame(demos):
     """A demonstration's `sees` flags the frames whose pixels show the target's colour (at any
     distance shading: a scalar multiple of it), computed here from the pixels alone."""
     agree, n = 0, 0
-    for seed in range(1_000_800, 1_000_830):
-        d = L.demonstrate(seed)
+    for d in demos:
         cat = L.CATEGORIES[d["cat"]]
         if cat in ("tv_monitor", "toilet"):  # greys: walls of the same hue exist
             continue
@@ -1539,12 +1545,20 @@ def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypa
         with open(tmp_path / "rl-timestep-s30.jsonl") as f:
             recs = [json.loads(x) for x in f]
         return recs, {k: v for k, v in recs[0].items() if k not in ("seconds", "rollout_share")}
+    scored = {}                                              # label: the weights it scored
+    real = L.evaluate
+    def evaluate(policy, cfg, label):
+        scored[label] = L.digest(policy.state_dict())
+        return real(policy, cfg, label)
+    monkeypatch.setattr(L, "evaluate", evaluate)
     two = L.main(rl + ["--episodes", "32", "--eval-every", "1"])
     recs, update = first_update()
     assert [r["eval"] for r in recs if "eval" in r] == two["evals"]
     one = L.main(rl)
     assert first_update()[1] == update                       # the same first update ...
-    assert [e["update"] for e in two["evals"]] == [1]
+    assert [e["update"] for e in two["evals"]] == [1] and list(scored) == ["update 1"]
+    weights = torch.load(tmp_path / "rl-timestep-s30.pt", weights_only=True)["model"]
+    assert scored["update 1"] == L.digest(weights)           # ... so the same weights were scored
     assert {k: v for k, v in two["evals"][0].items() if k != "update"} == one["after"]
 
 
