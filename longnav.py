@@ -9,6 +9,8 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
 
     python longnav.py --stage sft     # encoder pretraining + imitation warm-up, on held-out houses
     python longnav.py --stage rl      # HAPO fine-tuning of the SFT checkpoint
+    python longnav.py --stage eval    # a checkpoint's held-out table over evaluation seeds
+    python longnav.py --stage table   # the paper's Table III: every RL row over training seeds
     python longnav.py --stage show    # pictures: the walks of demonstrator and policy, curves
     python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
     torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft and rl use
@@ -16,9 +18,10 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
 
 Reading guide: the paper's core first, in pipeline order (config, world, camera, environment,
 demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, training), then one appendix
-of machinery (ranks and their launcher, caches and checkpoints, perception pretraining, metrics
-and progress lines, pictures, bench, CLI), which the core reaches through a few named helpers
-(my_share, gather_ranks, sync_grads, the caches, Progress, log_metrics, the reports). A line
+of machinery (ranks and their launcher, perception pretraining, caches and checkpoints, metrics
+and progress lines, evaluation seeds and the table, pictures, bench, CLI), which the core reaches
+through a few named helpers (my_share, gather_ranks, sync_grads, the caches, Progress,
+log_metrics, scored, the reports). A line
 implementing the paper's equation n says "Eq. (n)", the equation written out above it:
     (1) a_t ~ pi(. | s_t)          rollout           (2) multi-turn history     Policy.step, KVCache
     (3) A = G - V, G               hapo_advantages, discounted_returns
@@ -623,7 +626,7 @@ def render(body, house):
 def episode(seed):
     """Everything static about an episode seed: the house, its grid, the target category, the goal
     field, the start pose and the oracle horizon. Cached (~0.6 MB each): RL rolls out each episode
-    group_size times, and the SFT stage evaluates the same 200 episodes twice."""
+    group_size times, and every evaluation rolls out the same 200 held-out episodes."""
     rng = np.random.default_rng(seed)
     house = make_house(rng)
     grid = Grid(house)
@@ -1447,8 +1450,9 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
 def estimator(cfg):
     """hapo_advantages' settings for a run. HAPO: the leave-one-out kernel regression of Eq. (4)
     over every step, whitened over the batch (Eq. 11). The REINFORCE++ row (--kernel constant
-    --reward sparse) is REINFORCE++ exactly: one baseline, the batch's mean return with the
-    trajectory itself included (no leave-one-out), then the same whitening
+    --reward sparse) is REINFORCE++ exactly: one baseline, the mean return over the buffer's steps
+    with the trajectory itself included (no leave-one-out), then the same whitening, which cancels
+    any baseline constant over the batch: REINFORCE++'s whitened returns
     (test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus proves the special case)."""
     reinforce_pp = cfg.kernel == "constant" and cfg.reward == "sparse"
     return dict(kernel=cfg.kernel, sigma=cfg.sigma, gamma=cfg.gamma, loo=not reinforce_pp,
@@ -1471,8 +1475,10 @@ def ppo_terms(logits, actions, logp_old, adv, ref_logp):
     ClipCov and the logs read: A, log pi_theta(a), clipped (1) or not, KL, entropy.
 
     rho = pi_theta / pi_old (the policy that collected the rollout; the reference only enters the
-    KL); asymmetric clip [1 - 0.2, 1 + 0.28]; dual clip; full KL(pi_theta || pi_ref) over the four
-    actions. Pure: the caller gathers what ClipCov needs across ranks."""
+    KL). Where we depart from the paper: its text writes pi_ref in rho; the ratio to the rollout's
+    policy is PPO's, whose clip bounds one update's step. Asymmetric clip [1 - 0.2, 1 + 0.28];
+    dual clip; full KL(pi_theta || pi_ref) over the four actions. Pure: the caller gathers what
+    ClipCov needs across ranks."""
     logp_all = F.log_softmax(logits, -1)
     logp = logp_all.gather(1, actions[:, None])[:, 0]
     # rho_t = pi_theta(a_t | s_t) / pi_old(a_t | s_t), from log-probs (clamped: never inf)
@@ -1590,22 +1596,24 @@ def stage_sft(cfg, device):
     sampler = LengthSampler(lengths, cfg.sampling, np.random.default_rng(cfg.seed))
     progress = Progress(cfg.sft_steps, "sft", "steps")
     losses = []
-    step = 0
+    done = 0  # steps whose update the weights hold: what an interrupted checkpoint records
     try:
         for step in range(1, cfg.sft_steps + 1):
             batch = [demos[i] for i in sampler(cfg.batch)]
             mine = my_share(batch, [len(d["actions"]) for d in batch])  # this rank's trajectories
+            lr = sched.get_last_lr()[0]
             loss, slots = il_step(policy, opt, mine, sum(len(d["actions"]) for d in batch))
+            done = step
             sched.step()
             losses.append(sum_ranks(loss))
             log_metrics(metrics, dict(step=step, loss=losses[-1], tokens=int(sum_ranks(slots)),
-                                      lr=sched.get_last_lr()[0]))
+                                      lr=lr))
             progress.update(step, loss=np.mean(losses[-20:]))
     except KeyboardInterrupt:
-        save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step, start=start,
+        save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=done, start=start,
                         interrupted=True)
-        sys.exit(f"\ninterrupted at step {step}: checkpoint saved to {ck_path}")
-    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=step, start=start)
+        sys.exit(f"\ninterrupted at step {done}: checkpoint saved to {ck_path}")
+    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=done, start=start)
     trained = scored(policy, ck_path[:-3], cfg)
     check = instruction_check(policy, cfg, min(30, cfg.demos))
     return report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics)
@@ -1667,11 +1675,12 @@ def stage_rl(cfg, device):
     evals = []
     updates = cfg.episodes // ROLLOUT_BATCH
     progress = Progress(updates, "rl", "updates")
-    u = 0
+    done = 0  # updates the weights hold: what an interrupted checkpoint records
     try:
         for u in range(1, updates + 1):
             t_u = time.time()
             trajs, est, stats, t_rollout = rl_update(policy, ref, opt, cfg, buffer, u, rng, gen)
+            done = u
             rec = meter.record(u, buffer, trajs, est, stats, time.time() - t_u, t_rollout)
             log_metrics(metrics, rec)
             progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"],
@@ -1680,17 +1689,18 @@ def stage_rl(cfg, device):
                 evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
                 log_metrics(metrics, dict(eval=evals[-1]))
     except KeyboardInterrupt:
-        save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u, start=start,
+        save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=done, start=start,
                         interrupted=True)
-        sys.exit(f"\ninterrupted at update {u}: checkpoint saved to {ck_path}")
-    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=u, start=start)
+        sys.exit(f"\ninterrupted at update {done}: checkpoint saved to {ck_path}")
+    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=done, start=start)
     after = scored(policy, ck_path[:-3], cfg)
-    return report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics)
+    return report_rl(cfg, before, after, meter, evals, done, t0, ck_path, metrics)
 
 
 # ============================================================================ appendix: machinery
 # What the core calls but a reader of the paper can skip: data-parallel ranks and their launcher,
-# caches and checkpoints, metrics and progress lines, pictures, the bench and the CLI.
+# perception pretraining, caches and checkpoints, metrics and progress lines, evaluation seeds and
+# the table, pictures, the bench and the CLI.
 
 # ---------------------------------------------------------------- data-parallel ranks
 # Every rank runs this same program on its share of the episodes and gradients; these helpers put
@@ -1964,13 +1974,14 @@ def pretrain_encoder(cfg, device):
     for step in range(1, cfg.pretrain_steps + 1):
         idx = my_share(torch.randint(n, (256,), generator=gen))            # this rank's part of 256
         pred = head(encoder(frames[idx].to(device)))
-        loss = encoder_loss(pred, labels[idx].to(device)) * len(idx) / 256
+        mean = encoder_loss(pred, labels[idx].to(device))     # this rank's mean
+        loss = mean * len(idx) / 256                          # its share of the 256's mean
         opt.zero_grad()
         loss.backward()
         sync_grads(nn.ModuleList([encoder, head]))
         opt.step()
         sched.step()
-        progress.update(step, loss=loss.item())
+        progress.update(step, loss=mean.item())
     with torch.no_grad():
         pred = head(encoder(frames[n:].to(device))).cpu()
     y = labels[n:]
@@ -2358,19 +2369,23 @@ def mean_and_std(summaries):
 def evaluated(policy, stem, cfg, seeds=None):
     """policy's held-out table under evaluation seeds `seeds` (default 0..eval_seeds-1): each
     seed's summary, their mean and spread, and each episode's success, SPL and steps (for paired
-    comparisons). Recorded in stem.eval.json seed by seed: a seed these weights were already
-    scored under (the same episodes and delta) is read back, not redone."""
+    comparisons). Recorded in stem.eval.json seed by seed: a seed these weights (and model dims)
+    were already scored under, on the same episodes at the same delta, is read back, not redone.
+    Like a checkpoint, a record does not know the code that made it."""
     seeds = list(range(cfg.eval_seeds)) if seeds is None else seeds
     path = stem + ".eval.json"
-    identity = dict(weights=digest(policy.state_dict()), episodes=cfg.eval_episodes,
-                    delta=cfg.delta)
+    identity = dict(weights=digest(policy.state_dict()), dims=policy.dims,
+                    episodes=cfg.eval_episodes, delta=cfg.delta)
     known, oracle = {}, None  # evaluation seed: (summary, per-episode figures)
-    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+    with contextlib.suppress(Exception):  # absent, torn or foreign: rolled out anew
         with open(path) as f:
             rec = json.load(f)
-        if {k: rec.get(k) for k in identity} == identity:
-            known = dict(zip(rec["eval_seeds"], zip(rec["seeds"], rec["per_episode"])))
-            oracle = rec["oracle"]
+        if {k: rec[k] for k in identity} == identity:
+            by_seed = dict(zip(rec["eval_seeds"], zip(rec["seeds"], rec["per_episode"]),
+                               strict=True))
+            if all(len(e["success"]) == len(rec["oracle"]) == cfg.eval_episodes
+                   for _, e in by_seed.values()):
+                known, oracle = by_seed, rec["oracle"]
     known, oracle = gather_ranks([(known, oracle)])[0]  # rank 0's reading: it alone writes
     missing = [k for k in seeds if k not in known]
     for k in missing:
@@ -2434,7 +2449,7 @@ def run_is_complete(path, cfg, start):
 
 def run_seconds(stem):
     """The wall time of the RL run whose metrics are stem.jsonl (its summary line), else None."""
-    with contextlib.suppress(OSError, ValueError, IndexError):
+    with contextlib.suppress(OSError, ValueError, IndexError, AttributeError):
         with open(stem + ".jsonl") as f:
             last = json.loads(f.readlines()[-1])
         return last.get("seconds") if last.get("stage") == "rl" else None
@@ -2511,10 +2526,11 @@ def table_figures(records, seconds, cfg):
         rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=known)
     paired = {}
     rng = np.random.default_rng(cfg.seed)
-    def label(kernel):
+
+    def dense_row(kernel):
         return row_label(dataclasses.replace(cfg, kernel=kernel, reward="dense"))
-    ours = label("timestep")
-    for other in ("SFT", label("constant"), label("trajectory")):
+    ours = dense_row("timestep")
+    for other in ("SFT", dense_row("constant"), dense_row("trajectory")):
         theirs = records.get(other, [])
         if other == "SFT":  # one start for every run
             theirs = theirs * len(records.get(ours, []))
@@ -2545,7 +2561,11 @@ def stage_table(cfg, device):
     sft, ck = load_checkpoint(sft_path, device, make_sft)
     if ck.get("interrupted"):
         sys.exit(f"error: {sft_path} is from an interrupted run; finish it first: {make_sft}")
-    untrained = fresh_policy(Config(**ck["config"]), device, sft.encoder)
+    try:
+        made_with = Config(**ck["config"])
+    except TypeError:  # options this code does not know
+        sys.exit(f"error: {sft_path} was made by other code; make it anew: {make_sft}")
+    untrained = fresh_policy(made_with, device, sft.encoder)
     if digest(untrained.state_dict()) != ck.get("start"):
         sys.exit(f"error: the untrained policy {sft_path} began from cannot be rebuilt (made by "
                  f"other code or options); make it anew: {make_sft}")
@@ -2569,7 +2589,8 @@ def stage_table(cfg, device):
         if not run_is_complete(stem + ".pt", c, start):
             stage_rl(c, device)
         seconds.setdefault(row_label(c), []).append(run_seconds(stem))
-        policy = load_checkpoint(stem + ".pt", device, "")[0]
+        policy = load_checkpoint(stem + ".pt", device, f"python longnav.py --stage table --out "
+                                                       f"{cfg.out}")[0]
         records.setdefault(row_label(c), []).append(evaluated(policy, stem, cfg))
         rows, paired, md = write()
     print("\n" + md + f"table: {path}")

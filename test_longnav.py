@@ -1616,6 +1616,48 @@ def test_paired_bootstrap_interval():
     assert hi - lo < 0.5 * np.diff(np.percentile(unpaired, [2.5, 97.5]))[0]
 
 
+def test_an_evaluation_record_is_read_back_only_for_its_weights_episodes_and_delta(
+        tmp_path, monkeypatch):
+    """evaluated reads a seed back from stem.eval.json only if the record is of the same weights,
+    model dims, episodes and delta; anything else, torn or foreign, is rolled out anew."""
+    rolled = []
+
+    def held_out(policy, cfg, label):  # synthetic episodes whose steps name the seed that ran them
+        rolled.append(label)
+        return [dict(success=i % 2 == 0, spl=0.5, steps=100 * cfg.seed + i, oracle=40 + 90 * i)
+                for i in range(cfg.eval_episodes)]
+    monkeypatch.setattr(L, "held_out", held_out)
+    cfg = L.parse_args(["--eval-episodes", "3", "--eval-seeds", "2"])
+    torch.manual_seed(0)
+    pol = L.Policy(heads=2)
+    stem = str(tmp_path / "x")
+    first = L.evaluated(pol, stem, cfg)
+    assert rolled == ["x 0", "x 1"] and first["per_episode"][1]["steps"] == [100, 101, 102]
+    assert first["mean"]["sr"] == pytest.approx(200 / 3)
+    record = (tmp_path / "x.eval.json").read_bytes()
+    rolled.clear()
+    assert L.evaluated(pol, stem, cfg) == first and rolled == []           # read back
+    again = L.evaluated(pol, stem, cfg, [1, 2])                            # only the new seed
+    assert rolled == ["x 2"] and again["per_episode"][0] == first["per_episode"][1]
+    wider = L.Policy(heads=4)
+    wider.load_state_dict(pol.state_dict())                 # the same weights, other attention
+    moved = copy.deepcopy(pol)
+    with torch.no_grad():
+        next(moved.parameters()).add_(1e-3)
+    for policy, c in ((pol, dataclasses.replace(cfg, delta=0.99)), (wider, cfg), (moved, cfg),
+                      (pol, dataclasses.replace(cfg, eval_episodes=2))):
+        (tmp_path / "x.eval.json").write_bytes(record)
+        rolled.clear()
+        L.evaluated(policy, stem, c, [0])
+        assert rolled == ["x 0"]
+    rec = json.loads(record)
+    for bad in (record[:40], b"[1, 2]", json.dumps(dict(rec, oracle=None)).encode(),
+                json.dumps(dict(rec, per_episode=rec["per_episode"][:1])).encode()):
+        (tmp_path / "x.eval.json").write_bytes(bad)
+        rolled.clear()
+        assert L.evaluated(pol, stem, cfg) == first and rolled == ["x 0", "x 1"]
+
+
 def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
     """--stage table: a run whose checkpoint and evaluation exist is not redone, a run cut off
     midway is trained anew, and each row's figures are its runs' evaluations."""
