@@ -13,16 +13,16 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
     python longnav.py --stage table   # the paper's Table III: every RL row over training seeds
     python longnav.py --stage show    # pictures: the walks of demonstrator and policy, curves
     python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
-    torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft and rl use
-                                                        # every core by default: --ranks)
+    torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft, rl, eval and
+                                                        # table use every core by default: --ranks)
 
 Reading guide: the paper's core first, in pipeline order (config, world, camera, environment,
 demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, training), then one appendix
 of machinery (ranks and their launcher, perception pretraining, caches and checkpoints, metrics
 and progress lines, evaluation seeds and the table, pictures, bench, CLI), which the core reaches
 through a few named helpers (my_share, gather_ranks, sync_grads, the caches, Progress,
-log_metrics, scored, the reports). A line
-implementing the paper's equation n says "Eq. (n)", the equation written out above it:
+log_metrics, scored, the reports). A line implementing the paper's equation n says "Eq. (n)",
+the equation written out above it:
     (1) a_t ~ pi(. | s_t)          rollout           (2) multi-turn history     Policy.step, KVCache
     (3) A = G - V, G               hapo_advantages, discounted_returns
     (4) leave-one-out kernel V     hapo_advantages   (9) the Gaussian kernel    hapo_advantages
@@ -2145,7 +2145,7 @@ def load_checkpoint(path, device, make_with):
 
 # ---------------------------------------------------------------- metrics and progress lines
 class Progress:
-    """A line every few seconds: done/total, metrics, throughput and ETA."""
+    """A line at the first item, then every few seconds: done/total, metrics, throughput, ETA."""
 
     def __init__(self, total, label, unit, every=3.0, per_rank=False):
         if per_rank and n_ranks() > 1:  # counting rank 0's share
@@ -2155,7 +2155,7 @@ class Progress:
 
     def update(self, done, **metrics):
         now = time.time()
-        if now - self.last < self.every and done < self.total:
+        if now - self.last < self.every and 1 < done < self.total:
             return
         self.last = now
         rate = done / max(now - self.t0, 1e-9)
