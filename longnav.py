@@ -2348,6 +2348,14 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
 # then REINFORCE++, the per-trajectory kernel and the distance feature.
 TABLE_RUNS = (("timestep", "dense"), ("constant", "dense"), ("constant", "sparse"),
               ("trajectory", "dense"), ("distance", "dense"))
+# The paired comparisons the paper's claims make, as (kernel, reward) rows: RL beats imitation,
+# sparse RL does not, dense rewards beat sparse ones (the same constant baseline), and the timestep
+# kernel beats the uniform one, the per-trajectory one and the distance feature.
+TABLE_PAIRS = ((("timestep", "dense"), "SFT"), (("constant", "sparse"), "SFT"),
+               (("constant", "dense"), ("constant", "sparse")),
+               (("timestep", "dense"), ("constant", "dense")),
+               (("timestep", "dense"), ("trajectory", "dense")),
+               (("timestep", "dense"), ("distance", "dense")))
 # Options that say how a run runs, not what it trains (evaluation and ranks leave the weights as
 # they are: sampling is keyed by episode, and the ranks' summed gradients are one process's).
 NOT_TRAINING = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every", "checkpoint",
@@ -2513,9 +2521,8 @@ def per_episode(records, column, pick):
 
 def table_figures(records, seconds, cfg):
     """Each row's mean and spread over its runs (one run: over its evaluation seeds), and the
-    paired differences the paper's claims compare: sigma = 30 minus SFT (every run against the one
-    checkpoint it began from), minus sigma = inf and minus the per-trajectory kernel (on the
-    training seeds both have: records hold a row's runs in training seed order)."""
+    paired differences of TABLE_PAIRS, on the training seeds both rows have (records hold a row's
+    runs in training seed order; SFT is the one checkpoint every run began from)."""
     rows = {}
     for label, recs in records.items():
         if len(recs) > 1:
@@ -2524,27 +2531,27 @@ def table_figures(records, seconds, cfg):
             mean, std = recs[0]["mean"], recs[0]["std"]
         known = [x for x in seconds.get(label, []) if x is not None]
         rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=known)
-    paired = {}
-    rng = np.random.default_rng(cfg.seed)
 
-    def dense_row(kernel):
-        return row_label(dataclasses.replace(cfg, kernel=kernel, reward="dense"))
-    ours = dense_row("timestep")
-    for other in ("SFT", dense_row("constant"), dense_row("trajectory")):
-        theirs = records.get(other, [])
-        if other == "SFT":  # one start for every run
-            theirs = theirs * len(records.get(ours, []))
-        n = min(len(records.get(ours, [])), len(theirs))
+    def name(row):
+        return row if row == "SFT" else row_label(
+            dataclasses.replace(cfg, kernel=row[0], reward=row[1]))
+    paired = {}
+    for i, (a, b) in enumerate(TABLE_PAIRS):
+        ours, theirs = records.get(name(a), []), records.get(name(b), [])
+        if b == "SFT":  # one start for every run
+            theirs = theirs * len(ours)
+        n = min(len(ours), len(theirs))
         if n == 0:
             continue
-        far = np.array(records[ours][0]["oracle"]) > 200
+        rng = np.random.default_rng([cfg.seed, i])  # a pair's interval: not the other rows'
+        far = np.array(ours[0]["oracle"]) > 200
         p = dict(runs=n)
         for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
                                  ("sr>200", "success", far)):
-            a = per_episode(records[ours][:n], column, pick)
-            b = per_episode(theirs[:n], column, pick)
-            p[key] = [100 * x for x in paired_difference(a, b, rng)] if a.size else None
-        paired[f"{ours} - {other}"] = p
+            x = per_episode(ours[:n], column, pick)
+            y = per_episode(theirs[:n], column, pick)
+            p[key] = [100 * d for d in paired_difference(x, y, rng)] if x.size else None
+        paired[f"{name(a)} - {name(b)}"] = p
     return rows, paired
 
 

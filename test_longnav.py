@@ -1616,6 +1616,53 @@ def test_paired_bootstrap_interval():
     assert hi - lo < 0.5 * np.diff(np.percentile(unpaired, [2.5, 97.5]))[0]
 
 
+def _synthetic_record(rng, p, seeds=3, n=60):
+    """An evaluation record of n episodes under each evaluation seed, each a success with
+    probability p, the oracle horizons spanning the three bins."""
+    oracle = [30 + 5 * i for i in range(n)]
+    summaries, per_episode = [], []
+    for _ in range(seeds):
+        success = rng.random(n) < p
+        eps = [dict(success=bool(s), spl=0.8 * s, oracle=o) for s, o in zip(success, oracle)]
+        summaries.append(L.summarize(eps))
+        per_episode.append(dict(success=success.tolist(), spl=(0.8 * success).tolist()))
+    mean, std = L.mean_and_std(summaries)
+    return dict(seeds=summaries, mean=mean, std=std, per_episode=per_episode, oracle=oracle)
+
+
+def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
+    """Each claim's difference is a - b over the training seeds both rows have (SFT: the one
+    start of every run), and beyond 200 steps over those episodes alone; a row's figures are
+    the mean and the n - 1 spread of its runs' means."""
+    rng = np.random.default_rng(0)
+    sft, inf = [_synthetic_record(rng, 0.3)], [_synthetic_record(rng, 0.5)]
+    s30 = [_synthetic_record(rng, 0.7), _synthetic_record(rng, 0.6)]
+    rpp = [_synthetic_record(rng, 0.4), _synthetic_record(rng, 0.45)]
+    records = {"SFT": sft, "HAPO (sigma=30)": s30, "HAPO (sigma=inf)": inf,
+               "REINFORCE++ (sparse)": rpp}
+    rows, paired = L.table_figures(records, {}, L.parse_args([]))
+    assert list(paired) == ["HAPO (sigma=30) - SFT", "REINFORCE++ (sparse) - SFT",
+                            "HAPO (sigma=inf) - REINFORCE++ (sparse)",
+                            "HAPO (sigma=30) - HAPO (sigma=inf)"]     # no per-traj, no distance
+
+    def success(recs, far=False):  # (runs, seeds, episodes)
+        x = np.array([[e["success"] for e in r["per_episode"]] for r in recs], float)
+        return x[..., np.array(recs[0]["oracle"]) > 200] if far else x
+    for name, a, b, n in (("HAPO (sigma=30) - SFT", s30, sft * 2, 2),
+                          ("REINFORCE++ (sparse) - SFT", rpp, sft * 2, 2),
+                          ("HAPO (sigma=inf) - REINFORCE++ (sparse)", inf, rpp[:1], 1),
+                          ("HAPO (sigma=30) - HAPO (sigma=inf)", s30[:1], inf, 1)):
+        p = paired[name]
+        assert p["runs"] == n
+        assert p["sr"][0] == pytest.approx(100 * (success(a) - success(b)).mean())
+        assert p["sr>200"][0] == pytest.approx(100 * (success(a, True) - success(b, True)).mean())
+        assert p["sr"][1] < p["sr"][0] < p["sr"][2]
+    means = [100 * success([r]).mean() for r in s30]
+    assert rows["HAPO (sigma=30)"]["mean"]["sr"] == pytest.approx(np.mean(means))
+    assert rows["HAPO (sigma=30)"]["std"]["sr"] == pytest.approx(np.std(means, ddof=1))
+    assert rows["SFT"]["std"] == sft[0]["std"] and rows["SFT"]["runs"] == 1
+
+
 def test_an_evaluation_record_is_read_back_only_for_its_weights_episodes_and_delta(
         tmp_path, monkeypatch):
     """evaluated reads a seed back from stem.eval.json only if the record is of the same weights,
