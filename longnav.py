@@ -2455,12 +2455,14 @@ def run_is_complete(path, cfg, start):
     return whole and ck.get("start") == start and mine == theirs
 
 
-def run_seconds(stem):
-    """The wall time of the RL run whose metrics are stem.jsonl (its summary line), else None."""
+def run_summary(stem):
+    """The summary line of the RL run whose metrics are stem.jsonl (its wall time, every kernel's
+    value error, the returns' correlations), else None."""
     with contextlib.suppress(OSError, ValueError, IndexError, AttributeError):
         with open(stem + ".jsonl") as f:
             last = json.loads(f.readlines()[-1])
-        return last.get("seconds") if last.get("stage") == "rl" else None
+        keys = {"seconds", "value_error_by_kernel", "return_correlation"}
+        return last if last.get("stage") == "rl" and keys <= last.keys() else None
     return None
 
 
@@ -2510,6 +2512,24 @@ def table_markdown(rows, paired, cfg):
         cells = [f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]" if p[k] else "-"
                  for k in ("sr", "spl", "sr>200")]
         lines.append(f"| {name} | {p['runs']} | " + " | ".join(cells) + " |")
+    lines += ["", "Tab. Horizon and the feature claim: the value error |G - V| of every kernel's "
+              "baseline, all computed on the row's own buffers at every update (the smallest in "
+              "bold), and the returns' correlation with the steps taken and with the goal's "
+              "distance; the mean over the row's runs. Sparse rows' returns are on another scale.",
+              "", "| row | runs | all steps: " + " / ".join(KERNELS) + " | t < 200 | t >= 200 "
+              "| corr(G, t) / corr(G, d) |", "| --- | --- | --- | --- | --- | --- |"]
+    for label, r in rows.items():
+        if not r["seconds"]:  # no RL run: no buffers
+            continue
+        ve = r["value_error"]
+        groups = []
+        for b in ("all", "t<200", "t>=200"):
+            known = [ve[k][b] for k in KERNELS if ve[k][b] is not None]
+            groups.append(" / ".join("-" if ve[k][b] is None else f"**{ve[k][b]:.3f}**"
+                                     if ve[k][b] == min(known) else f"{ve[k][b]:.3f}"
+                                     for k in KERNELS))
+        corr = " / ".join(f"{r['correlation'][f]:+.3f}" for f in ("timestep", "distance"))
+        lines.append(f"| {label} | {len(r['seconds'])} | " + " | ".join(groups) + f" | {corr} |")
     return "\n".join(lines) + "\n"
 
 
@@ -2519,18 +2539,30 @@ def per_episode(records, column, pick):
     return np.array([[ep[column] for ep in r["per_episode"]] for r in records])[..., pick]
 
 
-def table_figures(records, seconds, cfg):
-    """Each row's mean and spread over its runs (one run: over its evaluation seeds), and the
-    paired differences of TABLE_PAIRS, on the training seeds both rows have (records hold a row's
-    runs in training seed order; SFT is the one checkpoint every run began from)."""
+def mean_known(xs):
+    """The mean of the xs that are not None, else None."""
+    known = [x for x in xs if x is not None]
+    return float(np.mean(known)) if known else None
+
+
+def table_figures(records, summaries, cfg):
+    """Each row's mean and spread over its runs (one run: over its evaluation seeds), the mean
+    over its runs' summaries of their wall time, value errors and correlations, and the paired
+    differences of TABLE_PAIRS, on the training seeds both rows have (records hold a row's runs in
+    training seed order; SFT is the one checkpoint every run began from)."""
     rows = {}
     for label, recs in records.items():
         if len(recs) > 1:
             mean, std = mean_and_std([r["mean"] for r in recs])
         else:
             mean, std = recs[0]["mean"], recs[0]["std"]
-        known = [x for x in seconds.get(label, []) if x is not None]
-        rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=known)
+        done = [x for x in summaries.get(label, []) if x is not None]
+        ve = {k: {b: mean_known([x["value_error_by_kernel"][k][b] for x in done])
+                  for b in ("all", "t<200", "t>=200")} for k in KERNELS}
+        corr = {f: mean_known([x["return_correlation"][f] for x in done])
+                for f in ("timestep", "distance")}
+        rows[label] = dict(mean=mean, std=std, runs=len(recs),
+                           seconds=[x["seconds"] for x in done], value_error=ve, correlation=corr)
 
     def name(row):
         return row if row == "SFT" else row_label(
@@ -2579,10 +2611,10 @@ def stage_table(cfg, device):
     start = digest(sft.state_dict())                  # where every RL run begins
     records = {"No Training": [evaluated(untrained, os.path.join(cfg.out, "untrained"), cfg)],
                "SFT": [evaluated(sft, sft_path[:-3], cfg)]}
-    seconds = {}  # each RL row's runs' wall times, from their metrics files
+    summaries = {}  # each RL row's runs' summary lines, from their metrics files
 
     def write():
-        rows, paired = table_figures(records, seconds, cfg)
+        rows, paired = table_figures(records, summaries, cfg)
         md = table_markdown(rows, paired, cfg)
         save_atomic(path, lambda f: f.write(md.encode()))
         return rows, paired, md
@@ -2595,7 +2627,7 @@ def stage_table(cfg, device):
         print(f"[table] run {i + 1}/{len(runs)}: {row_label(c)}, training seed {k}", flush=True)
         if not run_is_complete(stem + ".pt", c, start):
             stage_rl(c, device)
-        seconds.setdefault(row_label(c), []).append(run_seconds(stem))
+        summaries.setdefault(row_label(c), []).append(run_summary(stem))
         policy = load_checkpoint(stem + ".pt", device, f"python longnav.py --stage table --out "
                                                        f"{cfg.out}")[0]
         records.setdefault(row_label(c), []).append(evaluated(policy, stem, cfg))

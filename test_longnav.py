@@ -1640,7 +1640,16 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     rpp = [_synthetic_record(rng, 0.4), _synthetic_record(rng, 0.45)]
     records = {"SFT": sft, "HAPO (sigma=30)": s30, "HAPO (sigma=inf)": inf,
                "REINFORCE++ (sparse)": rpp}
-    rows, paired = L.table_figures(records, {}, L.parse_args([]))
+    def summary(seconds, ve_timestep_far):  # an RL run's metrics summary line
+        ve = {k: {"all": 1.0 + i / 10, "t<200": 1.0 + i / 10, "t>=200": 1.0 + i / 10}
+              for i, k in enumerate(L.KERNELS)}
+        ve["timestep"]["t>=200"] = ve_timestep_far
+        return dict(stage="rl", seconds=seconds, value_error_by_kernel=ve,
+                    return_correlation=dict(timestep=-0.2, distance=0.1))
+    summaries = {"HAPO (sigma=30)": [summary(60, 0.5), summary(120, None)],
+                 "HAPO (sigma=inf)": [None]}                         # a run without its summary
+    cfg = L.parse_args([])
+    rows, paired = L.table_figures(records, summaries, cfg)
     assert list(paired) == ["HAPO (sigma=30) - SFT", "REINFORCE++ (sparse) - SFT",
                             "HAPO (sigma=inf) - REINFORCE++ (sparse)",
                             "HAPO (sigma=30) - HAPO (sigma=inf)"]     # no per-traj, no distance
@@ -1661,6 +1670,27 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     assert rows["HAPO (sigma=30)"]["mean"]["sr"] == pytest.approx(np.mean(means))
     assert rows["HAPO (sigma=30)"]["std"]["sr"] == pytest.approx(np.std(means, ddof=1))
     assert rows["SFT"]["std"] == sft[0]["std"] and rows["SFT"]["runs"] == 1
+    ve = rows["HAPO (sigma=30)"]["value_error"]
+    assert ve["timestep"]["t>=200"] == 0.5 and ve["distance"]["all"] == pytest.approx(1.3)
+    assert rows["HAPO (sigma=30)"]["seconds"] == [60, 120]
+    assert rows["HAPO (sigma=inf)"]["seconds"] == []
+    md = L.table_markdown(rows, paired, cfg).splitlines()
+    horizon = [x for x in md if x.startswith("| HAPO (sigma=30) | 2 | **")]
+    assert horizon == ["| HAPO (sigma=30) | 2 | **1.000** / 1.100 / 1.200 / 1.300 | **1.000** / "
+                       "1.100 / 1.200 / 1.300 | 1.000 / 1.100 / **0.500** / 1.300 | "
+                       "-0.200 / +0.100 |"]
+    assert not [x for x in md if x.startswith("| HAPO (sigma=inf) | 0 |")]
+    assert "| HAPO (sigma=30) | 2 | training seeds | " in "\n".join(md)
+
+
+def test_a_run_summary_is_read_only_from_a_whole_rl_metrics_file(tmp_path):
+    line = dict(stage="rl", seconds=5.0, value_error_by_kernel={}, return_correlation={})
+    for text, expected in ((json.dumps(line), line), (json.dumps(dict(line, stage="sft")), None),
+                           (json.dumps({"stage": "rl", "seconds": 5.0}), None), ("[1, 2]", None),
+                           ('{"stage": "rl", "sec', None), ("", None)):
+        (tmp_path / "x.jsonl").write_text('{"update": 1}\n' + text)
+        assert L.run_summary(str(tmp_path / "x")) == expected, text
+    assert L.run_summary(str(tmp_path / "absent")) is None
 
 
 def test_an_evaluation_record_is_read_back_only_for_its_weights_episodes_and_delta(
