@@ -2431,7 +2431,10 @@ def newest_checkpoint(out):
 def stage_eval(cfg, device):
     """A checkpoint's held-out table over evaluation seeds 0..N-1, their mean and spread."""
     path = cfg.checkpoint or newest_checkpoint(cfg.out)
-    policy = load_checkpoint(path, device, f"python longnav.py --stage sft --out {cfg.out}")[0]
+    policy, ck = load_checkpoint(path, device, f"python longnav.py --stage sft --out {cfg.out}")
+    trained_at = ck.get("config", {}).get("delta", cfg.delta)
+    if trained_at != cfg.delta:  # pruning is an inference-time choice (the bench sweeps it)
+        print(f"note: scored at --delta {cfg.delta}; {path} was trained at {trained_at}")
     rec = evaluated(policy, path[:-3] if path.endswith(".pt") else path, cfg)
     table([(f"eval seed {k}", m) for k, m in zip(rec["eval_seeds"], rec["seeds"])]
           + [("mean", rec["mean"])])

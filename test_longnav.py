@@ -1532,6 +1532,10 @@ def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsy
     for k in (0, 3):                                            # the episodes, rolled out here
         eps = L.rollout(policy, range(4), [(k, s) for s in range(4)], L.EVAL_STEPS, 0.995)
         assert rec["per_episode"][k]["steps"] == [int(e["steps"]) for e in eps]
+    _copy_caches(out, tmp_path, ("sft.pt",))                   # its record is written beside it
+    L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", str(tmp_path / "sft.pt"),
+            "--eval-seeds", "1", "--eval-episodes", "1", "--ranks", "1", "--delta", "0.99"])
+    assert "note: scored at --delta 0.99; " in capsys.readouterr().out  # trained at 0.995
 
 
 def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypatch):
