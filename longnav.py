@@ -2236,6 +2236,9 @@ def report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, 
                               seconds=round(time.time() - t0, 1)), metrics)
 
 
+VE_RANGES = ("all", "t<200", "t>=200")  # the steps Tab. Horizon averages the value error over
+
+
 def value_error(G, V):
     """The paper's VE (Tab. Horizon): |G - V| at every step, overall and split at t = 200."""
     err = np.abs(np.concatenate(G) - np.concatenate(V))
@@ -2259,7 +2262,7 @@ class RLMeter:
 
     def __init__(self, cfg):
         self.cfg = cfg
-        self.ve = {k: {b: [0.0, 0] for b in ("all", "t<200", "t>=200")} for k in KERNELS}
+        self.ve = {k: {b: [0.0, 0] for b in VE_RANGES} for k in KERNELS}
         self.corr = []
 
     def record(self, u, buffer, trajs, trained, stats, seconds, t_rollout):
@@ -2309,11 +2312,15 @@ def run_name(cfg):
     return name
 
 
+def kernel_name(kernel, sigma):
+    """A kernel as the paper's Table III names it."""
+    return {"constant": "sigma=inf", "trajectory": "per-traj", "timestep": f"sigma={sigma:g}",
+            "distance": f"distance, {sigma:g}"}[kernel]
+
+
 def row_label(cfg):
     """The run's row in the paper's Table III."""
-    label = {"constant": "HAPO (sigma=inf)", "trajectory": "HAPO (per-traj)",
-             "timestep": f"HAPO (sigma={cfg.sigma:g})",
-             "distance": f"HAPO (distance, {cfg.sigma:g})"}[cfg.kernel]
+    label = f"HAPO ({kernel_name(cfg.kernel, cfg.sigma)})"
     if cfg.reward == "sparse":  # the paper's REINFORCE++ row: one baseline for all, 1/0 outcome
         return "REINFORCE++ (sparse)" if cfg.kernel == "constant" else label + " sparse"
     return label
@@ -2328,7 +2335,7 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
         cells = [f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()]
         print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(cells))
     # the run's mean of the updates' correlations
-    corr_G = dict(zip(("timestep", "distance"), np.mean(meter.corr, 0).tolist()))
+    corr_G = dict(zip(GAUSSIAN, np.mean(meter.corr, 0).tolist()))  # keyed by the feature's kernel
     print(f"correlation of the returns G with the steps taken {corr_G['timestep']:.3f}, with the "
           f"goal's distance {corr_G['distance']:.3f}")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
@@ -2349,8 +2356,9 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
 TABLE_RUNS = (("timestep", "dense"), ("constant", "dense"), ("constant", "sparse"),
               ("trajectory", "dense"), ("distance", "dense"))
 # The paired comparisons the paper's claims make, as (kernel, reward) rows: RL beats imitation,
-# sparse RL does not, dense rewards beat sparse ones (the same constant baseline), and the timestep
-# kernel beats the uniform one, the per-trajectory one and the distance feature.
+# sparse RL does not, dense rewards beat sparse ones (sigma = inf against REINFORCE++: one baseline
+# for all, REINFORCE++'s without leave-one-out), and the timestep kernel beats sigma = inf, the
+# per-trajectory kernel and the distance feature.
 TABLE_PAIRS = ((("timestep", "dense"), "SFT"), (("constant", "sparse"), "SFT"),
                (("constant", "dense"), ("constant", "sparse")),
                (("timestep", "dense"), ("constant", "dense")),
@@ -2433,7 +2441,7 @@ def stage_eval(cfg, device):
     path = cfg.checkpoint or newest_checkpoint(cfg.out)
     policy, ck = load_checkpoint(path, device, f"python longnav.py --stage sft --out {cfg.out}")
     trained_at = ck.get("config", {}).get("delta", cfg.delta)
-    if trained_at != cfg.delta:  # pruning is an inference-time choice (the bench sweeps it)
+    if trained_at != cfg.delta:  # allowed (the bench sweeps it), but not what the policy learned
         print(f"note: scored at --delta {cfg.delta}; {path} was trained at {trained_at}")
     rec = evaluated(policy, path[:-3] if path.endswith(".pt") else path, cfg)
     table([(f"eval seed {k}", m) for k, m in zip(rec["eval_seeds"], rec["seeds"])]
@@ -2489,7 +2497,8 @@ def paired_difference(a, b, rng, n=2000):
 def table_markdown(rows, paired, cfg):
     """The paper's multi-turn table as Markdown: per row mean +- standard deviation over its
     training seeds of each run's mean over the evaluation seeds (a row of one run: over its
-    evaluation seeds, as the "+- over" column says), then the paired differences."""
+    evaluation seeds, as the "+- over" column says), then the paired differences and Tab.
+    Horizon."""
     def cell(m, s, key):
         return f"{m[key]:.1f} ± {s[key]:.1f}"
     lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}), "
@@ -2515,24 +2524,27 @@ def table_markdown(rows, paired, cfg):
         cells = [f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]" if p[k] else "-"
                  for k in ("sr", "spl", "sr>200")]
         lines.append(f"| {name} | {p['runs']} | " + " | ".join(cells) + " |")
-    lines += ["", "Tab. Horizon and the feature claim: the value error |G - V| of every kernel's "
-              "baseline, all computed on the row's own buffers at every update (the smallest in "
-              "bold), and the returns' correlation with the steps taken and with the goal's "
-              "distance; the mean over the row's runs. Sparse rows' returns are on another scale.",
-              "", "| row | runs | all steps: " + " / ".join(KERNELS) + " | t < 200 | t >= 200 "
+    kernels = " / ".join(kernel_name(k, cfg.sigma) for k in KERNELS)
+    lines += ["", "Tab. Horizon and Tab. Feature: the value error |G - V| of every kernel's "
+              "baseline, all computed on the row's own buffers at every update (the trained "
+              "kernel's with the run's own estimator, REINFORCE++'s without leave-one-out, the "
+              "others with HAPO's; the smallest in bold), and the returns' correlation with the "
+              "steps taken and with the goal's distance; the mean over the row's runs. Sparse "
+              "rows' returns are on another scale.", "",
+              f"| row | runs | all steps: {kernels} | t < 200 (the same order) | t >= 200 "
               "| corr(G, t) / corr(G, d) |", "| --- | --- | --- | --- | --- | --- |"]
     for label, r in rows.items():
-        if not r["seconds"]:  # no RL run: no buffers
+        if r["value_error"] is None:  # no RL run: no buffers
             continue
-        ve = r["value_error"]
-        groups = []
-        for b in ("all", "t<200", "t>=200"):
+        ve, groups = r["value_error"], []
+        for b in VE_RANGES:
             known = [ve[k][b] for k in KERNELS if ve[k][b] is not None]
             groups.append(" / ".join("-" if ve[k][b] is None else f"**{ve[k][b]:.3f}**"
                                      if ve[k][b] == min(known) else f"{ve[k][b]:.3f}"
                                      for k in KERNELS))
-        corr = " / ".join(f"{r['correlation'][f]:+.3f}" for f in ("timestep", "distance"))
-        lines.append(f"| {label} | {len(r['seconds'])} | " + " | ".join(groups) + f" | {corr} |")
+        corr = " / ".join("-" if r["correlation"][f] is None else f"{r['correlation'][f]:+.3f}"
+                          for f in GAUSSIAN)
+        lines.append(f"| {label} | {r['runs']} | " + " | ".join(groups) + f" | {corr} |")
     return "\n".join(lines) + "\n"
 
 
@@ -2549,10 +2561,10 @@ def mean_known(xs):
 
 
 def table_figures(records, summaries, cfg):
-    """Each row's mean and spread over its runs (one run: over its evaluation seeds), the mean
-    over its runs' summaries of their wall time, value errors and correlations, and the paired
-    differences of TABLE_PAIRS, on the training seeds both rows have (records hold a row's runs in
-    training seed order; SFT is the one checkpoint every run began from)."""
+    """Each row's mean and spread over its runs (one run: over its evaluation seeds); an RL row's
+    runs' wall times and the mean over them of their value errors and correlations (their summary
+    lines); and the paired differences of TABLE_PAIRS, on the training seeds both rows have
+    (records hold a row's runs in training seed order; SFT is the one start of every run)."""
     rows = {}
     for label, recs in records.items():
         if len(recs) > 1:
@@ -2560,25 +2572,29 @@ def table_figures(records, summaries, cfg):
         else:
             mean, std = recs[0]["mean"], recs[0]["std"]
         done = [x for x in summaries.get(label, []) if x is not None]
-        ve = {k: {b: mean_known([x["value_error_by_kernel"][k][b] for x in done])
-                  for b in ("all", "t<200", "t>=200")} for k in KERNELS}
-        corr = {f: mean_known([x["return_correlation"][f] for x in done])
-                for f in ("timestep", "distance")}
+        ve = corr = None
+        if label in summaries:  # an RL row (not No Training, SFT)
+            ve = {k: {b: mean_known([x["value_error_by_kernel"][k][b] for x in done])
+                      for b in VE_RANGES} for k in KERNELS}
+            corr = {f: mean_known([x["return_correlation"][f] for x in done]) for f in GAUSSIAN}
         rows[label] = dict(mean=mean, std=std, runs=len(recs),
-                           seconds=[x["seconds"] for x in done], value_error=ve, correlation=corr)
+                           seconds=[x["seconds"] for x in done], value_error=ve,
+                           correlation=corr)
 
     def name(row):
         return row if row == "SFT" else row_label(
             dataclasses.replace(cfg, kernel=row[0], reward=row[1]))
     paired = {}
-    for i, (a, b) in enumerate(TABLE_PAIRS):
+    for a, b in TABLE_PAIRS:
         ours, theirs = records.get(name(a), []), records.get(name(b), [])
         if b == "SFT":  # one start for every run
             theirs = theirs * len(ours)
         n = min(len(ours), len(theirs))
         if n == 0:
             continue
-        rng = np.random.default_rng([cfg.seed, i])  # a pair's interval: not the other rows'
+        comparison = f"{name(a)} - {name(b)}"
+        # seeded by its name: a pair's interval is the same whichever other rows exist
+        rng = np.random.default_rng([cfg.seed, zlib.crc32(comparison.encode())])
         far = np.array(ours[0]["oracle"]) > 200
         p = dict(runs=n)
         for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
@@ -2586,7 +2602,7 @@ def table_figures(records, summaries, cfg):
             x = per_episode(ours[:n], column, pick)
             y = per_episode(theirs[:n], column, pick)
             p[key] = [100 * d for d in paired_difference(x, y, rng)] if x.size else None
-        paired[f"{name(a)} - {name(b)}"] = p
+        paired[comparison] = p
     return rows, paired
 
 
@@ -2628,8 +2644,8 @@ def stage_table(cfg, device):
         c = dataclasses.replace(cfg, stage="rl", seed=k, kernel=kernel, reward=reward)
         stem = os.path.join(cfg.out, run_name(c))
         print(f"[table] run {i + 1}/{len(runs)}: {row_label(c)}, training seed {k}", flush=True)
-        if not run_is_complete(stem + ".pt", c, start):
-            stage_rl(c, device)
+        if not (run_is_complete(stem + ".pt", c, start) and run_summary(stem)):
+            stage_rl(c, device)  # a run without its summary line was cut off in its evaluation
         summaries.setdefault(row_label(c), []).append(run_summary(stem))
         policy = load_checkpoint(stem + ".pt", device, f"python longnav.py --stage table --out "
                                                        f"{cfg.out}")[0]

@@ -1518,7 +1518,9 @@ def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsy
     out, sft = sft_run
     L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", os.path.join(out, "sft.pt"),
             "--eval-seeds", "4", "--eval-episodes", "4", "--ranks", "1"])
-    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    printed = capsys.readouterr().out
+    assert "note:" not in printed                              # scored at its own delta
+    line = json.loads(printed.strip().splitlines()[-1])
     assert line["stage"] == "eval" and line["eval_seeds"] == [0, 1, 2, 3]
     assert line["seeds"][3] == sft["trained"]
     sr = [m["sr"] for m in line["seeds"]]
@@ -1636,14 +1638,16 @@ def _synthetic_record(rng, p, seeds=3, n=60):
 
 def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     """Each claim's difference is a - b over the training seeds both rows have (SFT: the one
-    start of every run), and beyond 200 steps over those episodes alone; a row's figures are
-    the mean and the n - 1 spread of its runs' means."""
+    start of every run), seed k against seed k, and beyond 200 steps over those episodes alone; a
+    pair's interval is the same whichever other rows exist; a row's figures are the mean and the
+    n - 1 spread of its runs' means, and of its runs' value errors those known."""
     rng = np.random.default_rng(0)
     sft, inf = [_synthetic_record(rng, 0.3)], [_synthetic_record(rng, 0.5)]
     s30 = [_synthetic_record(rng, 0.7), _synthetic_record(rng, 0.6)]
     rpp = [_synthetic_record(rng, 0.4), _synthetic_record(rng, 0.45)]
     records = {"SFT": sft, "HAPO (sigma=30)": s30, "HAPO (sigma=inf)": inf,
                "REINFORCE++ (sparse)": rpp}
+
     def summary(seconds, ve_timestep_far):  # an RL run's metrics summary line
         ve = {k: {"all": 1.0 + i / 10, "t<200": 1.0 + i / 10, "t>=200": 1.0 + i / 10}
               for i, k in enumerate(L.KERNELS)}
@@ -1670,6 +1674,13 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
         assert p["sr"][0] == pytest.approx(100 * (success(a) - success(b)).mean())
         assert p["sr>200"][0] == pytest.approx(100 * (success(a, True) - success(b, True)).mean())
         assert p["sr"][1] < p["sr"][0] < p["sr"][2]
+        assert p["spl"][0] == pytest.approx(0.8 * p["sr"][0])             # spl = 0.8 x success
+    # seed k against seed k: a row against a copy of itself differs by exactly nothing
+    same = L.table_figures(dict(records, **{"HAPO (sigma=inf)": list(s30)}), {}, cfg)[1]
+    assert same["HAPO (sigma=30) - HAPO (sigma=inf)"]["sr"] == [0.0, 0.0, 0.0]
+    fewer = L.table_figures({k: v for k, v in records.items() if "REINFORCE" not in k}, {}, cfg)[1]
+    assert list(fewer) == ["HAPO (sigma=30) - SFT", "HAPO (sigma=30) - HAPO (sigma=inf)"]
+    assert all(fewer[k] == paired[k] for k in fewer)
     means = [100 * success([r]).mean() for r in s30]
     assert rows["HAPO (sigma=30)"]["mean"]["sr"] == pytest.approx(np.mean(means))
     assert rows["HAPO (sigma=30)"]["std"]["sr"] == pytest.approx(np.std(means, ddof=1))
@@ -1683,7 +1694,9 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     assert horizon == ["| HAPO (sigma=30) | 2 | **1.000** / 1.100 / 1.200 / 1.300 | **1.000** / "
                        "1.100 / 1.200 / 1.300 | 1.000 / 1.100 / **0.500** / 1.300 | "
                        "-0.200 / +0.100 |"]
-    assert not [x for x in md if x.startswith("| HAPO (sigma=inf) | 0 |")]
+    assert "| all steps: sigma=inf / per-traj / sigma=30 / distance, 30 |" in md[-4]
+    unknown = " | ".join(["- / - / - / -"] * 3)                    # its run without a summary
+    assert md[-1] == f"| HAPO (sigma=inf) | 1 | {unknown} | - / - |"
     assert "| HAPO (sigma=30) | 2 | training seeds | " in "\n".join(md)
 
 
@@ -1781,6 +1794,14 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
         assert json.load(f)["per_episode"] == rec["per_episode"]
     figures = [{k: (r["mean"], r["std"]) for k, r in x["rows"].items()} for x in (first, third)]
     assert figures[0] == figures[1]                          # the same seed: the same run
+    calls.clear()
+    metrics = tmp_path / "rl-timestep-s30.jsonl"
+    metrics.write_text("".join(metrics.read_text().splitlines(keepends=True)[:-1]))
+    fourth = L.main(argv)                                    # cut off in its final evaluation
+    assert [(c.kernel, c.seed) for c in calls] == [("timestep", 0)]
+    for label in ("HAPO (sigma=30)", "HAPO (sigma=inf)"):
+        ve = [x["rows"][label]["value_error"] for x in (first, fourth)]
+        assert ve[0] == ve[1] and ve[0]["timestep"]["all"] > 0
 
 
 def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
