@@ -1791,11 +1791,18 @@ def shared(fn, items, label, unit, everywhere=True, **show):
     return gather_ranks(out, everywhere)
 
 
+_interrupted = False  # set by the first Ctrl-C or SIGTERM
+
+
 def _interrupt(signum, frame):
-    # once: a second Ctrl-C (a terminal's, or `timeout`'s to the process group) must not cut the
-    # saving short with a traceback and a torn temporary file
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    """Ctrl-C or SIGTERM: KeyboardInterrupt, once. A second signal (a terminal's, or `timeout`'s
+    to the process group) must not cut the saving short with a traceback and a torn temporary
+    file. The first can land where Python swallows exceptions (a finalizer: pymunk frees its
+    spaces from one), so the next progress line raises it again."""
+    global _interrupted
+    if _interrupted:
+        return
+    _interrupted = True
     raise KeyboardInterrupt
 
 
@@ -2154,6 +2161,8 @@ class Progress:
         self.t0 = self.last = time.time()
 
     def update(self, done, **metrics):
+        if _interrupted:  # an interrupt a finalizer swallowed (see _interrupt)
+            raise KeyboardInterrupt
         now = time.time()
         if now - self.last < self.every and 1 < done < self.total:
             return

@@ -1512,6 +1512,24 @@ def test_ctrl_c_saves_a_loadable_checkpoint(sft_run, tmp_path, stage, ranks):
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
 
 
+def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_progress_line(monkeypatch):
+    """A signal can arrive while pymunk frees a space (a finalizer: Python prints the exception
+    and goes on); the run must still stop, and a second signal must not cut its saving short."""
+    monkeypatch.setattr(L, "_interrupted", False)
+    swallowed = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: swallowed.append(u.exc_type))
+
+    class Freed:
+        def __del__(self):
+            L._interrupt(signal.SIGINT, None)         # the signal, inside the finalizer
+    Freed()
+    assert swallowed == [KeyboardInterrupt]
+    progress = L.Progress(10, "x", "items")
+    with pytest.raises(KeyboardInterrupt):
+        progress.update(1)
+    L._interrupt(signal.SIGTERM, None)                # while saving: nothing raised
+
+
 def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsys):
     """--stage eval: each evaluation seed's table (seed 3's is the SFT stage's own, which ran with
     --seed 3), their mean and spread, and one JSON line."""
