@@ -1806,6 +1806,12 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def quiet_swallowed_interrupts():
+    """An interrupt a finalizer swallows is raised again (_interrupt): Python need not print it."""
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda u: None if u.exc_type is KeyboardInterrupt else hook(u)
+
+
 def cores():
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
@@ -1824,6 +1830,7 @@ def start_rank(device, r, n, url="env://"):
 def _rank_main(r, n, port, device, fn, args, q):
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches a rank once, from launch, as
     signal.signal(signal.SIGTERM, _interrupt)      # SIGTERM
+    quiet_swallowed_interrupts()
     try:
         start_rank(device, r, n, f"tcp://127.0.0.1:{port}")
         q.put((r, True, fn(*args)))
@@ -3067,6 +3074,7 @@ def main(argv=None):
     if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (the stages)
         signal.signal(signal.SIGINT, _interrupt)
         signal.signal(signal.SIGTERM, _interrupt)
+        quiet_swallowed_interrupts()
     if "WORLD_SIZE" in os.environ:  # started by torchrun, one process a rank
         world_size = int(os.environ["WORLD_SIZE"])
         if not 1 <= world_size <= min(PPO_BATCH, cfg.batch):

@@ -1519,11 +1519,18 @@ def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_progress_line(m
     swallowed = []
     monkeypatch.setattr(sys, "unraisablehook", lambda u: swallowed.append(u.exc_type))
 
+    L.quiet_swallowed_interrupts()                    # as a program or a rank: not printed
+
     class Freed:
         def __del__(self):
             L._interrupt(signal.SIGINT, None)         # the signal, inside the finalizer
+
+    class Broken:
+        def __del__(self):
+            raise ValueError                          # any other error is still printed
     Freed()
-    assert swallowed == [KeyboardInterrupt]
+    Broken()
+    assert swallowed == [ValueError] and L._interrupted
     progress = L.Progress(10, "x", "items")
     with pytest.raises(KeyboardInterrupt):
         progress.update(1)
