@@ -2660,9 +2660,11 @@ def stage_table(cfg, device):
         c = dataclasses.replace(cfg, stage="rl", seed=k, kernel=kernel, reward=reward)
         stem = os.path.join(cfg.out, run_name(c))
         print(f"[table] run {i + 1}/{len(runs)}: {row_label(c)}, training seed {k}", flush=True)
-        if not (run_is_complete(stem + ".pt", c, start) and run_summary(stem)):
+        summary = run_summary(stem)
+        if not (run_is_complete(stem + ".pt", c, start) and summary):
             stage_rl(c, device)  # a run without its summary line was cut off in its evaluation
-        summaries.setdefault(row_label(c), []).append(run_summary(stem))
+            summary = run_summary(stem)
+        summaries.setdefault(row_label(c), []).append(summary)
         policy = load_checkpoint(stem + ".pt", device, f"python longnav.py --stage table --out "
                                                        f"{cfg.out}")[0]
         records.setdefault(row_label(c), []).append(evaluated(policy, stem, cfg))
