@@ -364,7 +364,7 @@ def test_camera_sees_what_pymunk_segment_queries_see():
     what every column hits and how far, in 40 houses from random free poses and headings."""
     rng, cols, ref = np.random.default_rng(0), [], []
     for s in range(40):
-        house = L.episode(L.TRAIN_SEEDS + s)[0]
+        house = L.make_house(np.random.default_rng(L.TRAIN_SEEDS + s))  # the house alone
         free = np.argwhere(L.Grid(house).free)
         for iy, ix in free[rng.integers(len(free), size=20)]:
             b = body_in(
