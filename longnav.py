@@ -20,9 +20,12 @@ Reading guide: the paper's core first, in pipeline order (config, world, camera,
 demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, training), then one appendix
 of machinery (ranks and their launcher, perception pretraining, caches and checkpoints, metrics
 and progress lines, evaluation seeds and the table, pictures, bench, CLI), which the core reaches
-through a few named helpers (my_share, gather_ranks, sync_grads, the caches, Progress,
-log_metrics, scored, the reports). A line implementing the paper's equation n says "Eq. (n)",
-the equation written out above it:
+only through named helpers: the ranks' (my_share, gather_ranks, all_cat, sum_ranks, sync_grads,
+broadcast_weights, shared), pretrain_encoder, the checkpoints' (digest, save_checkpoint,
+save_interrupted, load_checkpoint, sft_command, run_name), the metrics' (Progress, log_metrics,
+RLMeter), scored, and the reports (describe, instruction_check, report_sft, report_rl). A line
+implementing the paper's equation n says "Eq. (n)", the equation written out in its docstring or
+the comment above it:
     (1) a_t ~ pi(. | s_t)          rollout           (2) multi-turn history     Policy.step, KVCache
     (3) A = G - V, G               hapo_advantages, discounted_returns
     (4) leave-one-out kernel V     hapo_advantages   (9) the Gaussian kernel    hapo_advantages
@@ -99,8 +102,8 @@ class Config:
     sigma: float = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. 9)",
                         lo=1e-3)
     gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
-    group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group)",
-                           lo=1, hi=16)
+    group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group); "
+                              "it divides an update's 16 rollouts", (1, 2, 4, 8, 16))
     reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success "
                                 "(REINFORCE++ row)", ("dense", "sparse"))
     rl_lr: float = _opt(1e-4, "RL learning rate", lo=0.0)
@@ -112,8 +115,9 @@ class Config:
                             lo=1)
     checkpoint: str = _opt("", "eval: the checkpoint (default: the newest RL one in --out, else "
                                "sft.pt)")
-    ranks: int = _opt(0, "processes for sft and rl (torch.distributed data parallel): 0 = one per "
-                         "core, at most 4 (one per GPU on CUDA); 1 = a single process", lo=0, hi=4)
+    ranks: int = _opt(0, "processes for sft, rl, eval and table (torch.distributed data "
+                         "parallel): 0 = one per core, at most 4 (one per GPU on CUDA); 1 = a "
+                         "single process", lo=0, hi=4)
     # model (defaults sized for a CPU)
     d_model: int = _opt(64, "transformer width", lo=8)
     layers: int = _opt(2, "transformer blocks", lo=1)
@@ -380,7 +384,6 @@ class Grid:
              for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
 
     def __init__(self, house):
-        self.house = house
         W, H = house.size
         self.nx, self.ny = int(round(W / CELL)), int(round(H / CELL))
         cx, cy = np.meshgrid((np.arange(self.nx) + 0.5) * CELL, (np.arange(self.ny) + 0.5) * CELL)
@@ -691,7 +694,6 @@ class NavEnv:
         self.max_steps, self.done = max_steps, True
 
     def reset(self, seed):
-        self.seed = seed
         self.house, self.grid, self.category, self.goal, start, self.oracle = episode(seed)
         self.body = Body(self.house)
         self.body.place(*start)
@@ -702,8 +704,8 @@ class NavEnv:
         return self._obs(), self._info()
 
     def _obs(self):
-        self.rgb, self.seen, self.cols = render(self.body, self.house)
-        return {"rgb": self.rgb, "instruction": CATEGORIES.index(self.category)}
+        rgb, self.seen, _ = render(self.body, self.house)
+        return {"rgb": rgb, "instruction": CATEGORIES.index(self.category)}
 
     @property
     def sees_target(self):
@@ -766,7 +768,7 @@ class Demonstrator:
         self.env, self.rng = env, rng
         self.prior = [ROOM_TYPES[t][1].get(env.category, 0.0) for t in env.house.types]
         # the search: rooms visited, the room it heads for and the field there, the scan
-        self.visited, self.room, self.path = set(), None, None
+        self.visited, self.room, self.room_field = set(), None, None
         self.scan, self.scan_dir = 0, LEFT
         # the target: instances and surface points seen, the field to them, how close to stop
         self.seen_ids, self.points, self.target = set(), [], None
@@ -832,14 +834,14 @@ class Demonstrator:
             far = env.grid.lookup(env.grid.field_to([env.body.pos]), centers)  # one field ranks all
             score = [3 * self.prior[r] - d / ROOM_M + rng.normal(0, 0.3) for r, d in zip(todo, far)]
             self.room = todo[int(np.argmax(score))]
-            self.path = env.grid.field_to([env.house.room_center(self.room)])
-        if env.grid.lookup(self.path, env.body.pos)[0] < 0.75:  # arrived: look around
+            self.room_field = env.grid.field_to([env.house.room_center(self.room)])
+        if env.grid.lookup(self.room_field, env.body.pos)[0] < 0.75:  # arrived: look around
             self.visited.add(self.room)
             self.room = None
             self.scan = int(rng.integers(4, 12))
             self.scan_dir = int(rng.choice([LEFT, RIGHT]))
             return self._explore()
-        return greedy_action(env.body, env.grid, self.path, -1.0)
+        return greedy_action(env.body, env.grid, self.room_field, -1.0)
 
 
 def demonstrate(seed, max_steps=EVAL_STEPS):
@@ -1122,7 +1124,7 @@ class Policy(nn.Module):
     def forward(self, episodes, padded=None):
         """One causal pass over whole recorded episodes (teacher forcing, PPO): their frozen-encoder
         features "feats", computed once when the episode was recorded, each with its kept-token
-        mask. Returns per-token action logits (B, L, 4), the positions (B, L) of action
+        mask. Returns per-token action logits (B, L, 4), the boolean mask (B, L) of the action
         tokens (whose rows are the per-step action logits, in step order) and the grounding logit
         (B, L): does the step's frame show the target? (imitation's auxiliary label).
 
@@ -1132,11 +1134,11 @@ class Policy(nn.Module):
         dev = self.device
         T = [len(e["actions"]) for e in episodes]
 
-        def steps(k):
+        def all_steps(k):
             return torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
-        feats = steps("feats")
-        acts = steps("actions")
-        keep = steps("keep")
+        feats = all_steps("feats")
+        acts = all_steps("actions")
+        keep = all_steps("keep")
         t = torch.as_tensor(np.concatenate([np.arange(n) for n in T]), device=dev)
         prev = acts.roll(1)                                                    # a_{t-1}; START at 0
         prev[t == 0] = START
@@ -1327,6 +1329,18 @@ def il_loss(logits, targets, is_act):
     return F.cross_entropy(logits[is_act], targets[is_act])                     # Eq. (10)
 
 
+def apply_grads(policy, opt, loss):
+    """One optimiser step on `loss` (imitation's and PPO's): the gradients summed over the ranks
+    (each rank's loss is its share of the batch's), clipped to norm 1. Returns the norm before
+    clipping."""
+    opt.zero_grad()
+    loss.backward()
+    sync_grads(policy)
+    norm = torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
+    opt.step()
+    return norm
+
+
 def il_step(policy, opt, mine, batch_steps):
     """One teacher-forced gradient step on this rank's demonstrations `mine`: one causal pass over
     each whole episode (Eq. 10 plus the grounding label). The loss is this rank's share of the
@@ -1343,11 +1357,7 @@ def il_step(policy, opt, mine, batch_steps):
     grounding = F.binary_cross_entropy_with_logits(seen[is_act], sees)
     loss = il_loss(logits, targets, is_act) + GROUND_W * grounding
     loss = loss * sum(len(d["actions"]) for d in mine) / batch_steps  # its share of the mean
-    opt.zero_grad()
-    loss.backward()
-    sync_grads(policy)
-    torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
-    opt.step()
+    apply_grads(policy, opt, loss)
     return loss.item(), is_act.shape[0] * is_act.shape[1]
 
 
@@ -1494,16 +1504,16 @@ def ppo_terms(logits, actions, logp_old, adv, ref_logp):
     kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                         # Eq. (11)
     p = logp_all.detach()
     entropy = -(p.exp() * p).sum(-1)
-    steps = torch.stack([adv, logp.detach(), (l2 > l1).float(), kl.detach(), entropy], 1)
-    return pg, kl, steps
+    terms = torch.stack([adv, logp.detach(), (l2 > l1).float(), kl.detach(), entropy], 1)
+    return pg, kl, terms
 
 
-def clipcov(steps, gen=None, ratio=COV_RATIO):
+def clipcov(terms, gen=None, ratio=COV_RATIO):
     """ClipCov (Cui et al. 2025) on ppo_terms' rows of a whole minibatch: among steps whose ratio
     is not clipped and whose covariance (A - mean A)(log pi - mean log pi) lies in (lb, ub), a
     random `ratio` of them (at least one) gets no policy gradient (it keeps the policy's entropy
     from collapsing). Returns those steps (bool, one per row)."""
-    A, lp, was_clipped = steps[:, 0], steps[:, 1], steps[:, 2] > 0
+    A, lp, was_clipped = terms[:, 0], terms[:, 1], terms[:, 2] > 0
     chosen = torch.zeros_like(was_clipped)
     if ratio > 0:
         cov = (A - A.mean()) * (lp - lp.mean())
@@ -1522,10 +1532,10 @@ def ppo_loss(pg, kl, weight, frozen):
     return (weight * (pg * ~frozen + KL_BETA * kl)).sum()                         # Eq. (11)
 
 
-def ppo_stats(steps, frozen):
+def ppo_stats(terms, frozen):
     """The minibatch's mean KL and entropy, and the shares of clipped and of ClipCov's steps."""
-    return dict(kl=steps[:, 3].mean().item(), clip_frac=(steps[:, 2] > 0).float().mean().item(),
-                cov_frac=frozen.float().mean().item(), entropy=steps[:, 4].mean().item())
+    return dict(kl=terms[:, 3].mean().item(), clip_frac=(terms[:, 2] > 0).float().mean().item(),
+                cov_frac=frozen.float().mean().item(), entropy=terms[:, 4].mean().item())
 
 
 def ppo_update(policy, ref, opt, trajs, A, order, gen):
@@ -1536,7 +1546,7 @@ def ppo_update(policy, ref, opt, trajs, A, order, gen):
     dev = policy.device
     stats = []
 
-    def steps(xs, dtype=torch.float32):  # per-trajectory arrays as one tensor of all their steps
+    def all_steps(xs, dtype=torch.float32):  # per-trajectory arrays as one tensor of their steps
         return torch.as_tensor(np.concatenate(xs), dtype=dtype, device=dev)
     policy.train()
     for mb in np.array_split(order, len(order) // PPO_BATCH):
@@ -1545,21 +1555,17 @@ def ppo_update(policy, ref, opt, trajs, A, order, gen):
         logits, is_act, _ = policy(batch)
         with torch.no_grad():
             ref_logp = F.log_softmax(ref(batch)[0][is_act], -1)
-        actions = steps([b["actions"] for b in batch], torch.long)
-        logp_old = steps([b["logp"] for b in batch])
-        adv = steps([A[i] for i in mine])
+        actions = all_steps([b["actions"] for b in batch], torch.long)
+        logp_old = all_steps([b["logp"] for b in batch])
+        adv = all_steps([A[i] for i in mine])
         # Eq. (11)'s 1 / (B |tau_i|) for every step of trajectory i, B the whole minibatch's size
-        weight = steps([np.full(len(b["actions"]), 1 / (len(mb) * len(b["actions"])))
-                        for b in batch])
+        weight = all_steps([np.full(len(b["actions"]), 1 / (len(mb) * len(b["actions"])))
+                            for b in batch])
         pg, kl, terms = ppo_terms(logits[is_act], actions, logp_old, adv, ref_logp)
         every, at = all_cat(terms)        # every rank's steps, in rank order; ours start at `at`
         frozen = clipcov(every, gen)
         loss = ppo_loss(pg, kl, weight, frozen[at:at + len(adv)])
-        opt.zero_grad()
-        loss.backward()
-        sync_grads(policy)
-        norm = torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
-        opt.step()
+        norm = apply_grads(policy, opt, loss)
         stats.append(dict(loss=sum_ranks(loss.item()), grad_norm=float(norm),
                           **ppo_stats(every, frozen)))
     return stats
@@ -1610,9 +1616,7 @@ def stage_sft(cfg, device):
                                       lr=lr))
             progress.update(step, loss=np.mean(losses[-20:]))
     except KeyboardInterrupt:
-        save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=done, start=start,
-                        interrupted=True)
-        sys.exit(f"\ninterrupted at step {done}: checkpoint saved to {ck_path}")
+        save_interrupted(ck_path, policy, opt, cfg, "step", done, stage="sft", start=start)
     save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=done, start=start)
     trained = scored(policy, ck_path[:-3], cfg)
     check = instruction_check(policy, cfg, min(30, cfg.demos))
@@ -1626,15 +1630,21 @@ def outcome_rewards(trajectory):
     return rewards
 
 
+def training_episodes(rng, group_size):
+    """The episode seeds of one update: ROLLOUT_BATCH / group_size fresh training episodes (seeds
+    from 10^6, never a held-out house), each rolled out group_size times (the trajectory
+    kernel's group)."""
+    ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // group_size)
+    return [int(s) for s in np.repeat(ep, group_size)]
+
+
 def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
     """One HAPO update: roll out ROLLOUT_BATCH new trajectories (group_size rollouts of each
     training episode), add them to the buffer, their advantages against the whole buffer (Eq. 3,
     4, 9), a PPO pass over them (Eq. 11). Returns the new trajectories, their estimate (A, G, V),
     the PPO statistics and the rollout's seconds."""
     t0 = time.time()
-    ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // cfg.group_size)
-    seeds = [int(s) for s in np.repeat(ep, cfg.group_size)][:ROLLOUT_BATCH]
-    seeds += [int(s) for s in ep[:ROLLOUT_BATCH - len(seeds)]]
+    seeds = training_episodes(rng, cfg.group_size)
     mine = my_share(list(range(ROLLOUT_BATCH)))      # this rank's rollouts; then every rank has all
     keys = [(cfg.seed, u, i) for i in mine]
     trajs = rollout(policy, [seeds[i] for i in mine], keys, RL_STEPS, cfg.delta,
@@ -1657,8 +1667,7 @@ def stage_rl(cfg, device):
     """Section IV-C's second stage: HAPO fine-tuning of the SFT checkpoint against its frozen copy
     (the KL reference), evaluated before and after on held-out houses."""
     torch.manual_seed(cfg.seed)
-    make_sft = f"python longnav.py --stage sft --out {cfg.out}"
-    policy, _ = load_checkpoint(os.path.join(cfg.out, "sft.pt"), device, make_sft)
+    policy, _ = load_checkpoint(os.path.join(cfg.out, "sft.pt"), device, sft_command(cfg.out))
     ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT policy
     start = digest(policy.state_dict())                # recorded: where training began
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
@@ -1689,9 +1698,7 @@ def stage_rl(cfg, device):
                 evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
                 log_metrics(metrics, dict(eval=evals[-1]))
     except KeyboardInterrupt:
-        save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=done, start=start,
-                        interrupted=True)
-        sys.exit(f"\ninterrupted at update {done}: checkpoint saved to {ck_path}")
+        save_interrupted(ck_path, policy, opt, cfg, "update", done, stage="rl", start=start)
     save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=done, start=start)
     after = scored(policy, ck_path[:-3], cfg)
     return report_rl(cfg, before, after, meter, evals, done, t0, ck_path, metrics)
@@ -2138,6 +2145,18 @@ def save_checkpoint(path, policy, opt, cfg, **extra):
     save_atomic(path, lambda f: torch.save(state, f))
 
 
+def save_interrupted(path, policy, opt, cfg, unit, done, **extra):
+    """A stage cut off by Ctrl-C or SIGTERM: save the `done` steps or updates, marked
+    interrupted, and end the run with one line."""
+    save_checkpoint(path, policy, opt, cfg, **{unit: done}, interrupted=True, **extra)
+    sys.exit(f"\ninterrupted at {unit} {done}: checkpoint saved to {path}")
+
+
+def sft_command(out):
+    """What makes the SFT checkpoint the later stages start from."""
+    return f"python longnav.py --stage sft --out {out}"
+
+
 def load_checkpoint(path, device, make_with):
     """(policy, checkpoint dict); a missing or corrupt file is one clear error line."""
     if not os.path.exists(path):
@@ -2279,7 +2298,7 @@ class RLMeter:
     def __init__(self, cfg):
         self.cfg = cfg
         self.ve = {k: {b: [0.0, 0] for b in VE_RANGES} for k in KERNELS}
-        self.corr = []
+        self.corr = {"timestep": [], "distance": []}  # by the feature: steps taken t, distance d
 
     def record(self, u, buffer, trajs, trained, stats, seconds, t_rollout):
         """The update's metrics record; adds its value errors to the run's sums. trained: the
@@ -2301,7 +2320,8 @@ class RLMeter:
         G = est[cfg.kernel][1]
         corr_t = correlation(G, [np.arange(len(g)) for g in G])
         corr_d = correlation(G, [t["dist"][:-1] for t in trajs])
-        self.corr.append((corr_t, corr_d))
+        self.corr["timestep"].append(corr_t)
+        self.corr["distance"].append(corr_d)
         ve = {"ve" + ("" if b == "all" else "_" + b): x for b, x in ve_mean[cfg.kernel].items()}
         return dict(update=u, episodes=u * ROLLOUT_BATCH,
                     sr=100 * float(np.mean([t["success"] for t in trajs])),
@@ -2310,6 +2330,10 @@ class RLMeter:
                     seconds=round(seconds, 2), rollout_share=round(t_rollout / seconds, 3),
                     corr_t=corr_t, corr_d=corr_d, **ve, ve_by_kernel=ve_mean,
                     **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
+
+    def correlations(self):
+        """The run's mean of the updates' correlations, by the feature."""
+        return {f: float(np.mean(c)) for f, c in self.corr.items()}
 
     def value_errors(self):
         """The run's value error of each kernel: its sums over every update's steps."""
@@ -2350,8 +2374,7 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
     for k, v in by_kernel.items():
         cells = [f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()]
         print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(cells))
-    # the run's mean of the updates' correlations
-    corr_G = dict(zip(GAUSSIAN, np.mean(meter.corr, 0).tolist()))  # keyed by the feature's kernel
+    corr_G = meter.correlations()
     print(f"correlation of the returns G with the steps taken {corr_G['timestep']:.3f}, with the "
           f"goal's distance {corr_G['distance']:.3f}")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
@@ -2398,7 +2421,7 @@ def mean_and_std(summaries):
     return each(summaries, lambda x: float(np.mean(x))), each(summaries, std)
 
 
-def evaluated(policy, stem, cfg, seeds=None):
+def recorded_eval(policy, stem, cfg, seeds=None):
     """policy's held-out table under evaluation seeds `seeds` (default 0..eval_seeds-1): each
     seed's summary, their mean and spread, and each episode's success, SPL and steps (for paired
     comparisons). Recorded in stem.eval.json seed by seed: a seed these weights (and model dims)
@@ -2442,7 +2465,7 @@ def evaluated(policy, stem, cfg, seeds=None):
 def scored(policy, stem, cfg):
     """The held-out table under the run's own seed, recorded in stem.eval.json: --stage eval and
     --stage table read it back instead of rolling it out again."""
-    return evaluated(policy, stem, cfg, [cfg.seed])["seeds"][0]
+    return recorded_eval(policy, stem, cfg, [cfg.seed])["seeds"][0]
 
 
 def newest_checkpoint(out):
@@ -2455,11 +2478,11 @@ def newest_checkpoint(out):
 def stage_eval(cfg, device):
     """A checkpoint's held-out table over evaluation seeds 0..N-1, their mean and spread."""
     path = cfg.checkpoint or newest_checkpoint(cfg.out)
-    policy, ck = load_checkpoint(path, device, f"python longnav.py --stage sft --out {cfg.out}")
+    policy, ck = load_checkpoint(path, device, sft_command(cfg.out))
     trained_at = ck.get("config", {}).get("delta", cfg.delta)
     if trained_at != cfg.delta:  # allowed (the bench sweeps it), but not what the policy learned
         print(f"note: scored at --delta {cfg.delta}; {path} was trained at {trained_at}")
-    rec = evaluated(policy, path[:-3] if path.endswith(".pt") else path, cfg)
+    rec = recorded_eval(policy, path[:-3] if path.endswith(".pt") else path, cfg)
     table([(f"eval seed {k}", m) for k, m in zip(rec["eval_seeds"], rec["seeds"])]
           + [("mean", rec["mean"])])
     std = rec["std"]
@@ -2631,7 +2654,7 @@ def stage_table(cfg, device):
     t0 = time.time()
     sft_path = os.path.join(cfg.out, "sft.pt")
     path = os.path.join(cfg.out, "table.md")
-    make_sft = f"python longnav.py --stage sft --out {cfg.out}"
+    make_sft = sft_command(cfg.out)
     sft, ck = load_checkpoint(sft_path, device, make_sft)
     if ck.get("interrupted"):
         sys.exit(f"error: {sft_path} is from an interrupted run; finish it first: {make_sft}")
@@ -2644,8 +2667,9 @@ def stage_table(cfg, device):
         sys.exit(f"error: the untrained policy {sft_path} began from cannot be rebuilt (made by "
                  f"other code or options); make it anew: {make_sft}")
     start = digest(sft.state_dict())                  # where every RL run begins
-    records = {"No Training": [evaluated(untrained, os.path.join(cfg.out, "untrained"), cfg)],
-               "SFT": [evaluated(sft, sft_path[:-3], cfg)]}
+    untrained_stem = os.path.join(cfg.out, "untrained")
+    records = {"No Training": [recorded_eval(untrained, untrained_stem, cfg)],
+               "SFT": [recorded_eval(sft, sft_path[:-3], cfg)]}
     summaries = {}  # each RL row's runs' summary lines, from their metrics files
 
     def write():
@@ -2667,7 +2691,7 @@ def stage_table(cfg, device):
         summaries.setdefault(row_label(c), []).append(summary)
         policy = load_checkpoint(stem + ".pt", device, f"python longnav.py --stage table --out "
                                                        f"{cfg.out}")[0]
-        records.setdefault(row_label(c), []).append(evaluated(policy, stem, cfg))
+        records.setdefault(row_label(c), []).append(recorded_eval(policy, stem, cfg))
         rows, paired, md = write()
     print("\n" + md + f"table: {path}")
     return finish("table", dict(rows=rows, paired=paired, table=path,
@@ -3034,7 +3058,7 @@ def imitation_rate(policy, demos, cfg, seconds=10.0):
     tokens = 0
     flops = 0.0
     t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds and n < len(batches):
+    while time.perf_counter() - t0 < seconds and 2 + n < len(batches):
         b = batches[2 + n]
         il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
         tokens += sum(1 + int(d["keep"].sum()) + len(d["actions"]) for d in b)  # valid tokens
@@ -3079,9 +3103,11 @@ def main(argv=None):
         quiet_swallowed_interrupts()
     if "WORLD_SIZE" in os.environ:  # started by torchrun, one process a rank
         world_size = int(os.environ["WORLD_SIZE"])
-        if not 1 <= world_size <= min(PPO_BATCH, cfg.batch):
-            sys.exit(f"error: {world_size} ranks; an update splits {PPO_BATCH} trajectories, so "
-                     f"at most that many")
+        most = min(PPO_BATCH, cfg.batch)
+        if not 1 <= world_size <= most:
+            sys.exit(f"error: {world_size} ranks; an update splits {most} trajectories (a PPO "
+                     f"minibatch of {PPO_BATCH}, an imitation --batch of {cfg.batch}), so at "
+                     f"most that many")
         start_rank(device, int(os.environ["RANK"]), world_size)
         try:
             return run_stage(cfg, device)

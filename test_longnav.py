@@ -1751,13 +1751,13 @@ def test_an_evaluation_record_is_read_back_only_for_its_weights_episodes_and_del
     torch.manual_seed(0)
     pol = L.Policy(heads=2)
     stem = str(tmp_path / "x")
-    first = L.evaluated(pol, stem, cfg)
+    first = L.recorded_eval(pol, stem, cfg)
     assert rolled == ["x 0", "x 1"] and first["per_episode"][1]["steps"] == [100, 101, 102]
     assert first["mean"]["sr"] == pytest.approx(200 / 3)
     record = (tmp_path / "x.eval.json").read_bytes()
     rolled.clear()
-    assert L.evaluated(pol, stem, cfg) == first and rolled == []           # read back
-    again = L.evaluated(pol, stem, cfg, [1, 2])                            # only the new seed
+    assert L.recorded_eval(pol, stem, cfg) == first and rolled == []       # read back
+    again = L.recorded_eval(pol, stem, cfg, [1, 2])                        # only the new seed
     assert rolled == ["x 2"] and again["per_episode"][0] == first["per_episode"][1]
     wider = L.Policy(heads=4)
     wider.load_state_dict(pol.state_dict())                 # the same weights, other attention
@@ -1768,14 +1768,14 @@ def test_an_evaluation_record_is_read_back_only_for_its_weights_episodes_and_del
                       (pol, dataclasses.replace(cfg, eval_episodes=2))):
         (tmp_path / "x.eval.json").write_bytes(record)
         rolled.clear()
-        L.evaluated(policy, stem, c, [0])
+        L.recorded_eval(policy, stem, c, [0])
         assert rolled == ["x 0"]
     rec = json.loads(record)
     for bad in (record[:40], b"[1, 2]", json.dumps(dict(rec, oracle=None)).encode(),
                 json.dumps(dict(rec, per_episode=rec["per_episode"][:1])).encode()):
         (tmp_path / "x.eval.json").write_bytes(bad)
         rolled.clear()
-        assert L.evaluated(pol, stem, cfg) == first and rolled == ["x 0", "x 1"]
+        assert L.recorded_eval(pol, stem, cfg) == first and rolled == ["x 0", "x 1"]
 
 
 def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
@@ -1846,6 +1846,7 @@ def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
         (["--no-such-flag"], "unrecognized"),
         (["--sigma", "0"], "out of range"),
         (["--kernel", "gaussian"], "invalid choice"),
+        (["--group-size", "6"], "invalid choice"),
         (["--heads", "5"], "divisible"),
         (["--heads", "64"], "even width"),
         (["--strips", "3"], "strips of a multiple of 4"),
