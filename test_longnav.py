@@ -1455,7 +1455,7 @@ def _free_port():
 MANY_RANKS = TINY[:-2]  # TINY without its --ranks 1
 
 
-def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path):
+def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeypatch):
     """Started as torchrun starts it (WORLD_SIZE, RANK, MASTER_ADDR, MASTER_PORT; gloo on
     localhost), two processes make the imitation losses and weights of one (to 1e-5), and write
     one demonstration cache; more ranks than an update can split is one line."""
@@ -1474,10 +1474,12 @@ def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path):
     _assert_same_sft(str(tmp_path), out)
     assert len([f for f in os.listdir(tmp_path) if f.startswith("demos-")]) == 1
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
-    five = subprocess.run(argv, env=env(0, 5), capture_output=True, text=True, timeout=120)
-    assert five.returncode == 1
-    assert five.stderr.strip().splitlines() == [five.stderr.strip()]
-    assert five.stderr.startswith("error: 5 ranks")
+    for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.setenv(k, env(0, 5)[k])           # in this process: it ends before a rank
+    monkeypatch.setattr(L, "start_rank", lambda *a: pytest.fail("a rank of 5 was started"))
+    with pytest.raises(SystemExit) as five:
+        L.main(argv[2:])
+    assert five.value.code.startswith("error: 5 ranks") and "\n" not in five.value.code
 
 
 def test_two_launched_ranks_train_what_one_process_trains(sft_run, tmp_path):
