@@ -1834,6 +1834,26 @@ def start_rank(device, r, n, url="env://"):
         sys.stdout = sys.stderr = open(os.devnull, "w")
 
 
+def free_port():
+    """A free localhost port for the ranks' rendezvous, below the system's ephemeral range: a rank
+    that connects before rank 0 listens retries from ephemeral source ports, and should one be
+    this very port, the socket connects to itself (a TCP self-connect) and that rank fails."""
+    import socket
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            low = int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):  # not Linux: below the usual ranges too
+        low = 32768
+    for port in np.random.default_rng().permutation(np.arange(max(1024, low - 8192), low)):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", int(port)))
+            except OSError:
+                continue
+        return int(port)
+    sys.exit("error: no free port on localhost for the ranks' rendezvous")
+
+
 def _rank_main(r, n, port, device, fn, args, q):
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches a rank once, from launch, as
     signal.signal(signal.SIGTERM, _interrupt)      # SIGTERM
@@ -1868,10 +1888,7 @@ def launch(fn, n, *args, device=torch.device("cpu")):
     collective another has left. Here Ctrl-C is passed on once (SIGTERM), every rank gets 30 s
     to save, and what is left is killed."""
     import multiprocessing
-    import socket
-    with socket.socket() as s:  # a free port on localhost for the rendezvous
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     ctx = multiprocessing.get_context("spawn")
     q = ctx.SimpleQueue()
     done = {}

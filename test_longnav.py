@@ -7,7 +7,6 @@ import json
 import math
 import os
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -1446,12 +1445,6 @@ def test_a_failing_rank_ends_the_run_with_one_line_and_keeps_the_checkpoint(sft_
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 MANY_RANKS = TINY[:-2]  # TINY without its --ranks 1
 
 
@@ -1461,7 +1454,7 @@ def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeyp
     one demonstration cache; more ranks than an update can split is one line."""
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("encoder-",))        # the demonstrations are made here
-    port = str(_free_port())
+    port = str(L.free_port())                          # as the launcher picks one
     argv = [sys.executable, L.__file__, "--stage", "sft", "--out", str(tmp_path)] + MANY_RANKS
 
     def env(rank, world):
@@ -1469,7 +1462,12 @@ def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeyp
                     MASTER_ADDR="127.0.0.1", MASTER_PORT=port)
     procs = [subprocess.Popen(argv, env=env(r, 2), stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for r in range(2)]
-    outs = [p.communicate(timeout=300) for p in procs]
+    try:
+        outs = [p.communicate(timeout=300) for p in procs]
+    except subprocess.TimeoutExpired:                  # a rank left alone: fail, never orphan it
+        for p in procs:
+            p.kill()
+        outs = [p.communicate() for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     _assert_same_sft(str(tmp_path), out)
     assert len([f for f in os.listdir(tmp_path) if f.startswith("demos-")]) == 1
