@@ -1448,7 +1448,7 @@ def test_a_failing_rank_ends_the_run_with_one_line_and_keeps_the_checkpoint(sft_
 MANY_RANKS = TINY[:-2]  # TINY without its --ranks 1
 
 
-def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeypatch):
+def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeypatch, capsys):
     """Started as torchrun starts it (WORLD_SIZE, RANK, MASTER_ADDR, MASTER_PORT; gloo on
     localhost), two processes make the imitation losses and weights of one (to 1e-5), and write
     one demonstration cache; more ranks than an update can split is one line."""
@@ -1475,9 +1475,11 @@ def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeyp
     for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         monkeypatch.setenv(k, env(0, 5)[k])           # in this process: it ends before a rank
     monkeypatch.setattr(L, "start_rank", lambda *a: pytest.fail("a rank of 5 was started"))
+    capsys.readouterr()
     with pytest.raises(SystemExit) as five:
         L.main(argv[2:])
     assert five.value.code.startswith("error: 5 ranks") and "\n" not in five.value.code
+    assert capsys.readouterr().err == ""                # the exit's line is all stderr gets
 
 
 def test_two_launched_ranks_train_what_one_process_trains(sft_run, tmp_path):
