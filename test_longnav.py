@@ -521,8 +521,11 @@ def test_default_evaluation_set_covers_the_three_horizon_bins():
     bins = [L.horizon_bin(L.episode(s)[5]) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 200)]
     share = {b: bins.count(b) / len(bins) for b in ("<50", "50-200", ">200")}
     assert share[">200"] >= 0.15 and share["<50"] >= 0.1 and share["50-200"] >= 0.3, share
-    train = {L.episode(s)[0] for s in range(L.TRAIN_SEEDS, L.TRAIN_SEEDS + 20)}
-    assert not train & {L.episode(s)[0] for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 20)}
+    def house(seed):  # an episode's house is the first draw of its seed's generator
+        return L.make_house(np.random.default_rng(seed))
+    assert house(L.EVAL_SEEDS + 7) == L.episode(L.EVAL_SEEDS + 7)[0]
+    train = {house(s) for s in range(L.TRAIN_SEEDS, L.TRAIN_SEEDS + 20)}
+    assert not train & {house(s) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 20)}
 
 
 def test_oracle_horizon_is_twice_a_shortest_path_follower():
@@ -1344,7 +1347,7 @@ def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(
     with pytest.raises(
         SystemExit, match="vision encoder in .* is not the one its policy learned on.*--stage sft"
     ):
-        L.main(["--stage", "rl", "--out", str(tmp_path)])
+        L.main(["--stage", "rl", "--out", str(tmp_path), "--ranks", "1"])
 
 
 # ------------------------------------------------------------ ranks (torch.distributed, gloo)
@@ -1834,10 +1837,10 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
 
 def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
     with pytest.raises(SystemExit, match="no checkpoint at .*python longnav.py --stage sft"):
-        L.main(["--stage", "rl", "--out", str(tmp_path)])
+        L.main(["--stage", "rl", "--out", str(tmp_path)])    # the default ranks: a rank's line
     (tmp_path / "sft.pt").write_bytes(b"not a checkpoint at all")
     with pytest.raises(SystemExit, match="not a readable longnav checkpoint"):
-        L.main(["--stage", "rl", "--out", str(tmp_path)])
+        L.main(["--stage", "rl", "--out", str(tmp_path), "--ranks", "1"])
 
 
 @pytest.mark.parametrize(
