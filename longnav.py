@@ -17,15 +17,15 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
                                                         # table use every core by default: --ranks)
 
 Reading guide: the paper's core first, in pipeline order (config, world, camera, environment,
-demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, training), then one appendix
-of machinery (ranks and their launcher, perception pretraining, caches and checkpoints, metrics
-and progress lines, evaluation seeds and the table, pictures, bench, CLI), which the core reaches
-only through named helpers: the ranks' (my_share, gather_ranks, all_cat, sum_ranks, sync_grads,
-broadcast_weights, shared), pretrain_encoder, the checkpoints' (digest, save_checkpoint,
-save_interrupted, load_checkpoint, sft_command, run_name), the metrics' (Progress, log_metrics,
-RLMeter), scored, and the reports (describe, instruction_check, report_sft, report_rl). A line
-implementing the paper's equation n says "Eq. (n)", the equation written out in its docstring or
-the comment above it:
+demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, training), then one appendix of
+machinery (ranks and their launcher, perception pretraining, caches and checkpoints, metrics and
+progress lines, evaluation seeds and the table, pictures, bench, CLI), which the core reaches only
+through named helpers: the ranks' (my_share, gather_ranks, all_cat, sum_ranks, sync_grads,
+broadcast_weights, shared), pretrain_encoder, the demonstrations' cache (cached_demos, demos_key),
+the checkpoints' (digest, save_checkpoint, save_interrupted, load_checkpoint, make_command,
+start_notes, run_name), the metrics' (Progress, log_metrics, RLMeter), scored, and the reports
+(describe, instruction_check, report_sft, report_rl). A line implementing the paper's equation n
+says "Eq. (n)", the equation written out in its docstring or the comment above it:
     (1) a_t ~ pi(. | s_t)          rollout           (2) multi-turn history     Policy.step, KVCache
     (3) A = G - V, G               hapo_advantages, discounted_returns
     (4) leave-one-out kernel V     hapo_advantages   (9) the Gaussian kernel    hapo_advantages
@@ -77,14 +77,17 @@ def _opt(default, help, choices=None, lo=None, hi=None):
 class Config:
     stage: str = _opt("sft", "what to run", STAGES)
     out: str = _opt("runs", "run folder: demos, checkpoints, metrics, pictures")
-    seed: int = _opt(0, "seed of the whole run (show: the episode to draw)", lo=0)
+    seed: int = _opt(0, "seed of an sft or rl run (its data, weights, draws and evaluation); "
+                        "table: of the bootstrap (its runs take training seeds 0..K-1); show: "
+                        "the episode to draw", lo=0)
     device: str = _opt("auto", "auto (CUDA when present), cpu or cuda", ("auto", "cpu", "cuda"))
     delta: float = _opt(0.995, "pruning threshold: a visual token is kept if max cosine < delta "
                                "(1 keeps all)", lo=0.0, hi=1.0)
     eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)",
                               lo=1)
     # perception pretraining: the frozen vision encoder E
-    views: int = _opt(40_000, "random training-house views the encoder is pretrained on", lo=1)
+    views: int = _opt(40_000, "random training-house views the encoder is pretrained on (100 a "
+                              "house: rounded up to a multiple of 100)", lo=1)
     pretrain_steps: int = _opt(1500, "encoder pretraining steps of 256 views", lo=1)
     # imitation warm-up (Section IV-C, appendix "SFT")
     demos: int = _opt(1000, "demonstrations generated on training houses", lo=1)
@@ -95,15 +98,16 @@ class Config:
     sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for "
                                     "stop bias) or random", ("uniform", "random"))
     # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
-    episodes: int = _opt(4000, "RL training episodes (the paper's budget)", lo=16)
+    episodes: int = _opt(4000, "RL training rollouts (the paper's budget), rounded down to "
+                               "updates of 16", lo=16)
     kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group), "
                                    "timestep (steps taken) or distance (steps still to walk: the "
                                    "goal's geodesic distance / 0.25 m)", KERNELS)
     sigma: float = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. 9)",
-                        lo=1e-3)
+                        lo=1e-3, hi=1e6)
     gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
-    group_size: int = _opt(4, "rollouts per training episode (the trajectory kernel's group); "
-                              "it divides an update's 16 rollouts", (1, 2, 4, 8, 16))
+    group_size: int = _opt(4, "rollouts of each training house, every row (the trajectory "
+                              "kernel's group); it divides an update's 16", (1, 2, 4, 8, 16))
     reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success "
                                 "(REINFORCE++ row)", ("dense", "sparse"))
     rl_lr: float = _opt(1e-4, "RL learning rate", lo=0.0)
@@ -844,11 +848,12 @@ class Demonstrator:
         return greedy_action(env.body, env.grid, self.room_field, -1.0)
 
 
-def demonstrate(seed, max_steps=EVAL_STEPS):
-    """Run the demonstrator on one episode; returns the frames it acted on, its actions, whether
+def demonstrate(seed):
+    """Run the demonstrator on one episode, within the evaluation budget (500 steps: the paper
+    truncates its demonstrations there); returns the frames it acted on, its actions, whether
     each frame shows the target (the grounding label of imitation), the positions it walked through
     (for pictures), success and the episode's info."""
-    env = NavEnv(max_steps)
+    env = NavEnv(EVAL_STEPS)
     obs, info = env.reset(seed)
     demo = Demonstrator(env, np.random.default_rng(seed + 12345))
     frames = [obs["rgb"]]
@@ -935,7 +940,8 @@ class Pruner:
         N = int(self.n.max())
         keep = torch.ones(rows, self.P, dtype=torch.bool, device=feats.device)
         if N:
-            # m_t = 1(max_j cos(x_t, x_j) < delta) over the kept x_j of earlier steps. Slots at
+            # m_t = 1(max_j cos(x_t, x_j) < delta) over the kept x_j of earlier steps (the paper:
+            # the raw product x_t . k with the cached keys; README, departures). Slots at
             # or past a row's count hold stale features (an earlier episode of the row, or last
             # step's dropped tokens): -2.0, below any cosine, takes them out of the max
             sim = feats @ self.hist[:, :N].transpose(1, 2)                       # (B, P, N)
@@ -1082,7 +1088,7 @@ class Policy(nn.Module):
         instruction = self.instr(cat) + s[self.slot_instr]
         # e_{t-1} = D(a_{t-1}), with the goal restated
         e = self.act(prev) + self.instr(cat) + s[self.slot_act]             # Eq. (5)
-        x = torch.cat([instruction[:, None], vis + s[:self.P], e[:, None]], 1)
+        x = torch.cat([instruction[:, None], vis + s[:self.P], e[:, None]], 1)       # Eq. (7)
         valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
         return x, valid, t[:, None].expand(valid.shape)
 
@@ -1289,7 +1295,12 @@ def make_demos(cfg):
 class LengthSampler:
     """Which demonstrations go into a batch. "uniform" (appendix, SFT data curation): pick a length
     bin of 50 steps uniformly, then a demo inside it, so long searches weigh as much as short ones
-    and the policy does not learn to stop at the typical length. "random": uniform over demos."""
+    and the policy does not learn to stop at the typical length. "random": uniform over demos.
+
+    Where we depart from the paper: it samples lengths 0-400 of demonstrations truncated at 500
+    steps; here the bins reach the 500-step budget and failed demonstrations stay in. Of the
+    default 1,000, the 23 of 400 steps or more (8 of them failures, 500 steps each) fill 3 of the
+    11 bins: 27 % of the draws and 47 % of the imitated actions (README, departures)."""
 
     def __init__(self, lengths, mode, rng, width=50):
         self.rng, self.mode, self.n = rng, mode, len(lengths)
@@ -1345,7 +1356,8 @@ def il_step(policy, opt, mine, batch_steps):
     """One teacher-forced gradient step on this rank's demonstrations `mine`: one causal pass over
     each whole episode (Eq. 10 plus the grounding label). The loss is this rank's share of the
     mean over the batch's `batch_steps` action tokens, so the ranks' summed gradients are one
-    process's. Returns the loss and the number of token slots the pass computed."""
+    process's. Returns the loss and the batch's padded token slots (B x its longest episode's
+    tokens)."""
     policy.train()
     device = policy.device
     logits, is_act, seen = policy(mine)
@@ -1381,16 +1393,18 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     the steps still to walk, round(d_t / STEP_M) from the geodesic distances `dists`, `distance`;
     its episode for the `trajectory` kernel, GRPO's group; one bin for `constant`, sigma = inf).
     Regression samples are every step (G_t', f(s_t')) or, with outcome=True, one per trajectory
-    (G_0, f(s_0)). Where no other sample carries weight (a lone trajectory, an unmatched group)
-    V = 0: the plain return, as verl's RLOO does for a group of one.
+    (G_0, f(s_0)). Where no other sample carries weight (a lone trajectory, an unmatched group,
+    a kernel weight that underflows) V = 0: the plain return, as verl's RLOO does for a group of
+    one.
 
     Normalisation of A = G - V over the n_new trajectories: "batch" whitens over every step (Eq.
     11, REINFORCE++, verl's unbiased variance, eps 1e-8); "group" standardises per episode group
     with each trajectory counted once (GRPO: unbiased std, eps 1e-6); "none". One difference from
     verl: without leave-one-out a lone trajectory is its own group's baseline, so its advantage is
     0 (no comparison, no signal), where verl's GRPO passes the raw score (mean 0, std 1).
-    Special cases, proved in the tests: constant + batch = REINFORCE++; trajectory + outcome + no
-    leave-one-out + group = GRPO; trajectory + outcome + leave-one-out + none = RLOO.
+    Special cases, proved in the tests: constant + no leave-one-out + batch = REINFORCE++;
+    trajectory + outcome + no leave-one-out + group = GRPO; trajectory + outcome + leave-one-out +
+    none = RLOO.
     Returns (advantages, returns G, baselines V) for the new trajectories, one array each."""
     G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]         # Eq. (3)
     lens = np.array([len(g) for g in G])
@@ -1419,18 +1433,21 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     # V(s_t^i) = sum_{j != i} sum_t' K(f(s_t^i), f(s_t'^j)) G_t'^j / sum_{j != i} sum_t' K(...).
     # K depends on the samples only through their bin, so the double sum over (j, t') collapses
     # into per-bin totals S[b] = sum of G in bin b and counts N[b]: numerator K[f] @ S and
-    # denominator K[f] @ N, and leave-one-out (j != i) subtracts trajectory i's own samples. Cost
-    # (steps) x (bins), no loop over pairs
+    # denominator K[f] @ N. Cost (steps) x (bins), no loop over pairs
     S = np.bincount(np.concatenate(xs), np.concatenate(ys), minlength=len(K))
-    N = np.bincount(np.concatenate(xs), minlength=len(K)).astype(float)
+    N = np.bincount(np.concatenate(xs), minlength=len(K))
     A = []
     V = []
     for i in range(len(G) - n_new, len(G)):
+        S_o, N_o = S, N
+        if loo:  # j != i: the others' totals, trajectory i's own samples taken out bin by bin
+            N_o = N - np.bincount(xs[i], minlength=len(K))                # exact: counts
+            S_o = np.where(N_o > 0, S - np.bincount(xs[i], ys[i], minlength=len(K)), 0.0)
         Kq = K[feat[i]]                                                               # (T_i, bins)
-        num, den = Kq @ S, Kq @ N
-        if loo:                                                                       # j != i
-            num, den = num - Kq[:, xs[i]] @ ys[i], den - Kq[:, xs[i]].sum(1)
-        v = np.where(den > 1e-12, num / np.maximum(den, 1e-300), 0.0)                # Eq. (4)
+        num, den = Kq @ S_o, Kq @ N_o
+        # far from every other sample den is tiny but still exact; 0 only if no other sample
+        # exists (or its weight underflows)
+        v = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)                # Eq. (4)
         V.append(v)
         # A_t^i = G_t^i - V(s_t^i)
         A.append(G[i] - v)                                                            # Eq. (3)
@@ -1438,6 +1455,7 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
         # A_norm = (A - mean(A | B)) / std(A | B), over every step of the new trajectories
         flat = np.concatenate(A)
         var = flat.var(ddof=1) if len(flat) > 1 else 0.0
+        # eps inside the root, as verl: the paper's "/ std + eps" would not guard the division
         A = [(a - flat.mean()) / np.sqrt(var + 1e-8) for a in A]                      # Eq. (11)
     elif norm == "group":
         g_new = np.asarray(groups)[len(G) - n_new:]
@@ -1463,7 +1481,9 @@ def estimator(cfg):
     --reward sparse) is REINFORCE++ exactly: one baseline, the mean return over the buffer's steps
     with the trajectory itself included (no leave-one-out), then the same whitening, which cancels
     any baseline constant over the batch: REINFORCE++'s whitened returns
-    (test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus proves the special case)."""
+    (test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus proves the special case).
+    Its returns take the run's gamma (0.95, the paper's; REINFORCE++'s libraries default to 1):
+    0.95^300 ~ 2e-7, so the first steps of a long success see almost none of its one reward."""
     reinforce_pp = cfg.kernel == "constant" and cfg.reward == "sparse"
     return dict(kernel=cfg.kernel, sigma=cfg.sigma, gamma=cfg.gamma, loo=not reinforce_pp,
                 outcome=False, norm="batch")
@@ -1471,7 +1491,8 @@ def estimator(cfg):
 
 # ============================================================================ PPO
 CLIP_LOW, CLIP_HIGH = 0.2, 0.28   # the asymmetric clip [1 - eps_l, 1 + eps_h] (appendix "RL")
-DUAL_CLIP = 3.0                   # for A < 0 the loss is capped at DUAL_CLIP |A|
+DUAL_CLIP = 3.0                   # for A < 0 the loss is capped at 3 |A| (verl's c; the paper
+                                  # names none)
 KL_BETA = 1e-3                    # beta of the KL term
 COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
 ROLLOUT_BATCH = 16                # new trajectories per update
@@ -1509,10 +1530,11 @@ def ppo_terms(logits, actions, logp_old, adv, ref_logp):
 
 
 def clipcov(terms, gen=None, ratio=COV_RATIO):
-    """ClipCov (Cui et al. 2025) on ppo_terms' rows of a whole minibatch: among steps whose ratio
-    is not clipped and whose covariance (A - mean A)(log pi - mean log pi) lies in (lb, ub), a
-    random `ratio` of them (at least one) gets no policy gradient (it keeps the policy's entropy
-    from collapsing). Returns those steps (bool, one per row)."""
+    """ClipCov (Cui et al. 2025) on ppo_terms' rows of a whole minibatch: the candidates are the
+    steps whose ratio is not clipped and whose covariance (A - mean A)(log pi - mean log pi) lies
+    in (lb, ub); max(1, ratio x all the minibatch's steps) of them (verl's clip_num: at 2e-4,
+    one), drawn at random, get no policy gradient (it keeps the policy's entropy from
+    collapsing). Returns those steps (bool, one per row)."""
     A, lp, was_clipped = terms[:, 0], terms[:, 1], terms[:, 2] > 0
     chosen = torch.zeros_like(was_clipped)
     if ratio > 0:
@@ -1633,7 +1655,9 @@ def outcome_rewards(trajectory):
 def training_episodes(rng, group_size):
     """The episode seeds of one update: ROLLOUT_BATCH / group_size fresh training episodes (seeds
     from 10^6, never a held-out house), each rolled out group_size times (the trajectory
-    kernel's group)."""
+    kernel's group). Where we depart from the paper: it dispatches distinct episodes; here every
+    row rolls each one out group_size times (4: 1,000 houses in 4,000 rollouts), so that all rows
+    train on the same kind of batch and only the kernel differs."""
     ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // group_size)
     return [int(s) for s in np.repeat(ep, group_size)]
 
@@ -1666,8 +1690,10 @@ def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
 def stage_rl(cfg, device):
     """Section IV-C's second stage: HAPO fine-tuning of the SFT checkpoint against its frozen copy
     (the KL reference), evaluated before and after on held-out houses."""
-    torch.manual_seed(cfg.seed)
-    policy, _ = load_checkpoint(os.path.join(cfg.out, "sft.pt"), device, sft_command(cfg.out))
+    torch.manual_seed(cfg.seed)  # nothing below draws from it: seeded so that any draw repeats
+    sft_path = os.path.join(cfg.out, "sft.pt")
+    policy, ck = load_checkpoint(sft_path, device, make_command(sft_path))
+    start_notes(sft_path, ck, cfg)
     ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT policy
     start = digest(policy.state_dict())                # recorded: where training began
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
@@ -1935,7 +1961,8 @@ LABELS = len(OBJECTS) + 1 + len(ROOM_TYPES) + 2   # per strip: what (objects, no
 WHAT = slice(0, len(OBJECTS) + 1)                 # ... laid out: no object, then each category,
 WALL = slice(WHAT.stop, WHAT.stop + len(ROOM_TYPES))  # each room type's wall, the two log depths
 DEPTH = slice(WALL.stop, LABELS)
-PRETRAIN_SEEDS = 3_000_000     # training houses from here, 100 views each; one more in ten scores E
+PRETRAIN_SEEDS = 3_000_000     # training houses from here; one more in ten scores E
+VIEWS_PER_HOUSE = 100
 
 
 def strip_labels(cols, strips):
@@ -1958,16 +1985,17 @@ def strip_labels(cols, strips):
     return np.concatenate(labels, -1).astype(np.float32)
 
 
-def random_views(seed, strips, n=100):
-    """n views of training house `seed` from random free poses (at the agent's headings): frames
-    (n, H, W, 3) and the labels of their `strips` strips. Perception pretraining's data."""
+def random_views(seed, strips):
+    """VIEWS_PER_HOUSE views of training house `seed` from random free poses (at the agent's
+    headings): their frames (n, H, W, 3) and the labels of their `strips` strips. Perception
+    pretraining's data."""
     rng = np.random.default_rng(seed)
     house = make_house(rng)
     free = np.argwhere(Grid(house).free)
     body = Body(house)
     frames = []
     cols = []
-    for iy, ix in free[rng.integers(len(free), size=n)]:
+    for iy, ix in free[rng.integers(len(free), size=VIEWS_PER_HOUSE)]:
         x, y = (ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL
         body.place(x, y, int(rng.integers(360 // TURN_DEG)))
         img, _, c = render(body, house)
@@ -1995,14 +2023,14 @@ def pretrain_encoder(cfg, device):
     if report is not None:
         return encoder.requires_grad_(False).eval(), report
     t0 = time.time()
-    houses = -(-cfg.views // 100)                      # to train on; then a tenth as many held out
+    houses = -(-cfg.views // VIEWS_PER_HOUSE)          # to train on; then a tenth as many held out
     first = PRETRAIN_SEEDS + cfg.seed * 10_000_000
     seeds = [first + i for i in range(houses + max(1, houses // 10))]
     make = functools.partial(random_views, strips=cfg.strips)
     views = shared(make, seeds, "views", "houses")
     frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
     labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
-    n = 100 * houses                                   # views before n train E, the rest score it
+    n = VIEWS_PER_HOUSE * houses                       # views before n train E, the rest score it
     head = nn.Linear(FEAT, LABELS).to(device)          # a linear probe: features linearly readable
     params = [*encoder.parameters(), *head.parameters()]
     opt = torch.optim.AdamW(params, lr=3e-3, weight_decay=0.0)
@@ -2078,7 +2106,8 @@ def demos_key(cfg):
 def encoder_key(cfg):
     """The pretrained encoder depends on the world's views, their labels and its training."""
     code = WORLD_CODE + (Encoder, strip_labels, random_views, encoder_loss, pretrain_encoder)
-    constants = WORLD_CONSTANTS + ("FEAT", "LABELS", "WHAT", "WALL", "DEPTH", "PRETRAIN_SEEDS")
+    constants = WORLD_CONSTANTS + ("FEAT", "LABELS", "WHAT", "WALL", "DEPTH", "PRETRAIN_SEEDS",
+                                   "VIEWS_PER_HOUSE")
     return cache_key(code, constants, cfg.seed, cfg.views, cfg.pretrain_steps, cfg.strips)
 
 
@@ -2169,9 +2198,23 @@ def save_interrupted(path, policy, opt, cfg, unit, done, **extra):
     sys.exit(f"\ninterrupted at {unit} {done}: checkpoint saved to {path}")
 
 
-def sft_command(out):
-    """What makes the SFT checkpoint the later stages start from."""
-    return f"python longnav.py --stage sft --out {out}"
+def make_command(path):
+    """What makes the checkpoint at path anew: --stage sft for an sft.pt, else its RL run."""
+    out = os.path.dirname(path) or "."
+    if os.path.basename(path) == "sft.pt":
+        return f"python longnav.py --stage sft --out {out}"
+    return f"python longnav.py --stage rl --out {out}, with the options of the run it names"
+
+
+def start_notes(path, ck, cfg):
+    """One line each where a stage goes on from a checkpoint that is not what it expects: one an
+    interrupted run left, or one trained at another --delta (allowed: the bench sweeps it)."""
+    if ck.get("interrupted"):
+        unit = "step" if ck.get("stage") == "sft" else "update"
+        print(f"note: {path} is from an interrupted run; its weights hold {unit} {ck.get(unit)}")
+    trained_at = ck.get("config", {}).get("delta", cfg.delta)
+    if trained_at != cfg.delta:
+        print(f"note: --delta {cfg.delta} here; {path} was trained at {trained_at}")
 
 
 def load_checkpoint(path, device, make_with):
@@ -2251,7 +2294,7 @@ def table(rows):
 
 
 @torch.no_grad()
-def instruction_check(policy, cfg, n=30):
+def instruction_check(policy, cfg, n):
     """Does the policy read its instruction? On n demonstrations in houses used neither for
     training nor for evaluation: the mean p(STOP) at the demonstrator's STOP steps with the right
     goal, and with each of the five wrong ones. A grounded policy seldom stops beside an object it
@@ -2495,10 +2538,8 @@ def newest_checkpoint(out):
 def stage_eval(cfg, device):
     """A checkpoint's held-out table over evaluation seeds 0..N-1, their mean and spread."""
     path = cfg.checkpoint or newest_checkpoint(cfg.out)
-    policy, ck = load_checkpoint(path, device, sft_command(cfg.out))
-    trained_at = ck.get("config", {}).get("delta", cfg.delta)
-    if trained_at != cfg.delta:  # allowed (the bench sweeps it), but not what the policy learned
-        print(f"note: scored at --delta {cfg.delta}; {path} was trained at {trained_at}")
+    policy, ck = load_checkpoint(path, device, make_command(path))
+    start_notes(path, ck, cfg)
     rec = recorded_eval(policy, path[:-3] if path.endswith(".pt") else path, cfg)
     table([(f"eval seed {k}", m) for k, m in zip(rec["eval_seeds"], rec["seeds"])]
           + [("mean", rec["mean"])])
@@ -2671,7 +2712,7 @@ def stage_table(cfg, device):
     t0 = time.time()
     sft_path = os.path.join(cfg.out, "sft.pt")
     path = os.path.join(cfg.out, "table.md")
-    make_sft = sft_command(cfg.out)
+    make_sft = make_command(sft_path)
     sft, ck = load_checkpoint(sft_path, device, make_sft)
     if ck.get("interrupted"):
         sys.exit(f"error: {sft_path} is from an interrupted run; finish it first: {make_sft}")
@@ -2918,7 +2959,7 @@ def stage_show(cfg, device):
     summary = dict(seed=cfg.seed, category=category, success=d["success"],
                    steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
     if os.path.exists(ck):
-        policy = load_checkpoint(ck, device, "")[0]
+        policy = load_checkpoint(ck, device, make_command(ck))[0]
         ep = rollout(policy, [cfg.seed], [(cfg.seed, cfg.seed)], EVAL_STEPS, cfg.delta, rows=1)[0]
         frames, path = walk(cfg.seed, ep["actions"])
         maps.append(draw_map(h, path, category))
@@ -2963,7 +3004,7 @@ def stage_bench(cfg, device):
     # 2. per-step policy latency with and without the KV cache, batch 1, real frames
     ck = os.path.join(cfg.out, "sft.pt")
     if os.path.exists(ck):
-        policy = load_checkpoint(ck, device, "")[0]
+        policy = load_checkpoint(ck, device, make_command(ck))[0]
     else:
         policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
     policy.eval()
@@ -3095,6 +3136,13 @@ def pick_device(name):
     return torch.device("cuda" if use_cuda else "cpu")
 
 
+def gpu_a_rank(device, n):
+    """On CUDA each rank needs a GPU of its own (NCCL refuses two ranks on one)."""
+    if device.type == "cuda" and n > torch.cuda.device_count():
+        sys.exit(f"error: {n} ranks on CUDA need a GPU each; torch sees "
+                 f"{torch.cuda.device_count()} (--ranks sets how many)")
+
+
 def run_stage(cfg, device):
     stages = {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl,
               "eval": stage_eval, "table": stage_table}
@@ -3125,6 +3173,7 @@ def main(argv=None):
             sys.exit(f"error: {world_size} ranks; an update splits {most} trajectories (a PPO "
                      f"minibatch of {PPO_BATCH}, an imitation --batch of {cfg.batch}), so at "
                      f"most that many")
+        gpu_a_rank(device, int(os.environ.get("LOCAL_WORLD_SIZE", world_size)))
         start_rank(device, int(os.environ["RANK"]), world_size)
         try:
             return run_stage(cfg, device)
@@ -3136,6 +3185,7 @@ def main(argv=None):
         n = torch.cuda.device_count() if device.type == "cuda" else cores()
     n = min(n, PPO_BATCH, cfg.batch)
     if cfg.stage in ("sft", "rl", "eval", "table") and n > 1:
+        gpu_a_rank(device, n)
         return launch(run_stage, n, cfg, device, device=device)[0]
     return run_stage(cfg, device)
 

@@ -955,6 +955,17 @@ def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
     assert np.abs(V2[0] - V[0]).max() > 1e-6               # the others' do
 
 
+def test_a_step_far_from_every_other_sample_keeps_its_kernel_regression():
+    """One 350-step rollout among short ones (sigma = 30): its late steps' baselines are tiny
+    weighted sums, still Eq. (4), not 0; leaving itself out loses no precision there."""
+    rng = np.random.default_rng(8)
+    R = ragged(rng, 5, lo=20, hi=40) + [rng.normal(size=350)]
+    G_ref, V_ref = naive_baseline(R, 0.95, 30.0)
+    _, _, V = L.hapo_advantages(R, list(range(6)), 1, "timestep", sigma=30.0, norm="none")
+    np.testing.assert_allclose(V[0], V_ref[-1], rtol=1e-9, atol=1e-12)
+    assert np.all(V[0][300:] != 0)
+
+
 def test_distance_kernel_regresses_on_the_steps_still_to_walk():
     rng = np.random.default_rng(16)
     R = ragged(rng, 6, hi=20)
@@ -1568,7 +1579,7 @@ def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsy
     _copy_caches(out, tmp_path, ("sft.pt",))                   # its record is written beside it
     L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", str(tmp_path / "sft.pt"),
             "--eval-seeds", "1", "--eval-episodes", "1", "--ranks", "1", "--delta", "0.99"])
-    assert "note: scored at --delta 0.99; " in capsys.readouterr().out  # trained at 0.995
+    assert "note: --delta 0.99 here; " in capsys.readouterr().out        # trained at 0.995
 
 
 def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypatch):
@@ -1606,13 +1617,16 @@ def test_outcome_rewards_are_one_at_the_end_of_a_success():
     assert L.outcome_rewards(dict(actions=np.ones(1, int), success=True)).tolist() == [1.0]
 
 
-def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path, monkeypatch):
-    """--reward sparse (the REINFORCE++ row): each rollout's return is its success, 1 or 0."""
+def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path, monkeypatch, capsys):
+    """--reward sparse (the REINFORCE++ row): each rollout's return is its success, 1 or 0. (Begun
+    from an sft.pt an interrupted run left, which the stage says.)"""
     out, _ = sft_run
-    _copy_caches(out, tmp_path, ("sft.pt",))
+    ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
+    torch.save(dict(ck, interrupted=True), tmp_path / "sft.pt")
     monkeypatch.setattr(L, "RL_STEPS", 40)
     s = L.main(TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1", "--kernel", "constant",
                           "--reward", "sparse"])
+    assert f"note: {tmp_path / 'sft.pt'} is from an interrupted run" in capsys.readouterr().out
     assert s["row"] == "REINFORCE++ (sparse)" and s["reward"] == "sparse"
     with open(tmp_path / "rl-constant-sparse.jsonl") as f:
         [update] = [r for r in map(json.loads, f) if "update" in r]
@@ -1841,6 +1855,44 @@ def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
     (tmp_path / "sft.pt").write_bytes(b"not a checkpoint at all")
     with pytest.raises(SystemExit, match="not a readable longnav checkpoint"):
         L.main(["--stage", "rl", "--out", str(tmp_path), "--ranks", "1"])
+    rl = str(tmp_path / "rl-distance-s30.pt")                 # an RL run's: made by --stage rl
+    with pytest.raises(SystemExit, match="no checkpoint at .*rl-distance-s30.pt; make it with: "
+                                         "python longnav.py --stage rl --out "):
+        L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", rl, "--ranks", "1"])
+
+
+def test_more_ranks_than_gpus_is_one_clear_line(tmp_path, monkeypatch):
+    """NCCL refuses two ranks on one GPU: with one GPU, --ranks 2 (or torchrun's two local
+    processes) ends before any rank starts."""
+    monkeypatch.setattr(L, "pick_device", lambda name: torch.device("cuda"))
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(L, "launch", lambda *a, **k: pytest.fail("ranks were started"))
+    monkeypatch.setattr(L, "start_rank", lambda *a: pytest.fail("a rank was started"))
+    argv = ["--stage", "rl", "--out", str(tmp_path), "--device", "cuda"]
+    with pytest.raises(SystemExit, match="^error: 2 ranks on CUDA need a GPU each; torch sees 1"):
+        L.main(argv + ["--ranks", "2"])
+    for k, v in dict(WORLD_SIZE="2", RANK="0", LOCAL_WORLD_SIZE="2").items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(SystemExit, match="^error: 2 ranks on CUDA need a GPU each"):
+        L.main(argv)
+
+
+def test_a_stage_says_when_its_start_is_not_what_it_expects(capsys):
+    """start_notes: a checkpoint an interrupted run left, or one trained at another --delta, is
+    one note each, and a whole one at the same delta none."""
+    cfg = L.parse_args(["--delta", "0.99"])
+    L.start_notes("runs/sft.pt", dict(stage="sft", step=25, config=dict(delta=0.99)), cfg)
+    assert capsys.readouterr().out == ""
+    L.start_notes("runs/sft.pt", dict(stage="sft", step=7, interrupted=True,
+                                      config=dict(delta=0.995)), cfg)
+    assert capsys.readouterr().out.splitlines() == [
+        "note: runs/sft.pt is from an interrupted run; its weights hold step 7",
+        "note: --delta 0.99 here; runs/sft.pt was trained at 0.995",
+    ]
+    L.start_notes("runs/rl.pt", dict(stage="rl", update=3, interrupted=True,
+                                     config=dict(delta=0.99)), cfg)
+    assert capsys.readouterr().out.splitlines() == [
+        "note: runs/rl.pt is from an interrupted run; its weights hold update 3"]
 
 
 @pytest.mark.parametrize(
@@ -1857,6 +1909,7 @@ def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
         (["--strips", "3"], "strips of a multiple of 4"),
         (["--strips", "32"], "strips of a multiple of 4"),
         (["--sigma", "nan"], "finite"),
+        (["--sigma", "1e200"], "out of range"),
         (["--lr", "inf"], "finite"),
     ],
 )
