@@ -95,8 +95,8 @@ class Config:
     batch: int = _opt(4, "trajectories per imitation step (imitation is compute-bound: small "
                          "batches, many steps)", lo=1)
     lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
-    sampling: str = _opt("uniform", "demo sampling: uniform over lengths (the paper's cure for "
-                                    "stop bias) or random", ("uniform", "random"))
+    sampling: str = _opt("uniform", "demo sampling: uniform over lengths 0-400 (the paper's cure "
+                                    "for stop bias) or random", ("uniform", "random"))
     # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
     episodes: int = _opt(4000, "RL training rollouts (the paper's budget), rounded down to "
                                "updates of 16", lo=16)
@@ -1292,20 +1292,22 @@ def make_demos(cfg):
     return cached_demos(os.path.join(cfg.out, f"demos-{demos_key(cfg)}.npz"), make)
 
 
+CURATED_STEPS = 400  # "uniform" draws lengths 0-400 of the demonstrations (truncated at 500)
+
+
 class LengthSampler:
     """Which demonstrations go into a batch. "uniform" (appendix, SFT data curation): pick a length
-    bin of 50 steps uniformly, then a demo inside it, so long searches weigh as much as short ones
-    and the policy does not learn to stop at the typical length. "random": uniform over demos.
-
-    Where we depart from the paper: it samples lengths 0-400 of demonstrations truncated at 500
-    steps; here the bins reach the 500-step budget and failed demonstrations stay in. Of the
-    default 1,000, the 23 of 400 steps or more (8 of them failures, 500 steps each) fill 3 of the
-    11 bins: 27 % of the draws and 47 % of the imitated actions (README, departures)."""
+    bin of 50 steps below CURATED_STEPS uniformly, then a demo inside it, so long searches weigh
+    as much as short ones and the policy does not learn to stop at the typical length. Longer
+    demonstrations (2 % of the default 1,000, a third of them failures that ran the 500-step
+    budget) are never drawn: as 3 more bins they were 27 % of the draws and 47 % of the imitated
+    actions, and SFT reached 45 % instead of 60 % (README). "random": uniform over all demos."""
 
     def __init__(self, lengths, mode, rng, width=50):
         self.rng, self.mode, self.n = rng, mode, len(lengths)
-        bins = np.asarray(lengths) // width
-        self.bins = [np.flatnonzero(bins == b) for b in np.unique(bins)]
+        lengths = np.asarray(lengths)
+        bins = np.where(lengths < CURATED_STEPS, lengths // width, -1)  # -1: never drawn
+        self.bins = [np.flatnonzero(bins == b) for b in np.unique(bins[bins >= 0])]
 
     def __call__(self, k):
         if self.mode == "random":

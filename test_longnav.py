@@ -767,17 +767,21 @@ def test_instruction_check_measures_p_stop_under_right_and_wrong_goals():
 
 
 def test_length_balanced_sampler_flattens_the_length_histogram():
+    """The appendix's uniform sampling over lengths 0-400: every 50-step bin below 400 as often,
+    a longer demonstration never; random sampling follows the data."""
     rng = np.random.default_rng(0)
     lengths = np.r_[
-        rng.integers(1, 50, 800), rng.integers(50, 150, 150), rng.integers(150, 400, 50)
+        rng.integers(1, 50, 800), rng.integers(50, 150, 150), rng.integers(150, 400, 50),
+        rng.integers(400, 501, 30),
     ]
     bins = lengths // 50
     share = lambda idx: np.bincount(bins[idx], minlength=bins.max() + 1) / len(idx)
     uniform = share(L.LengthSampler(lengths, "uniform", np.random.default_rng(1))(20_000))
     raw = share(L.LengthSampler(lengths, "random", np.random.default_rng(1))(20_000))
-    target = 1 / len(np.unique(bins))
-    assert np.abs(uniform - target).max() < 0.2 * target
-    assert raw[0] > 0.7 and np.abs(raw - target).max() > 3 * target
+    assert np.all(uniform[8:] == 0)                                  # 400 steps or more: never
+    target = 1 / 8
+    assert np.abs(uniform[:8] - target).max() < 0.2 * target
+    assert raw[0] > 0.7 and raw[8:].sum() > 0.02 and np.abs(raw - target).max() > 3 * target
 
 
 # ------------------------------------------------------------ HAPO
