@@ -1301,7 +1301,7 @@ class LengthSampler:
     as much as short ones and the policy does not learn to stop at the typical length. Longer
     demonstrations (2 % of the default 1,000, a third of them failures that ran the 500-step
     budget) are never drawn: as 3 more bins they were 27 % of the draws and 47 % of the imitated
-    actions, and SFT reached 45 % instead of 60 % (README). "random": uniform over all demos."""
+    actions, and SFT reached 47 % instead of 58 % (README). "random": uniform over all demos."""
 
     def __init__(self, lengths, mode, rng, width=50):
         self.rng, self.mode, self.n = rng, mode, len(lengths)
