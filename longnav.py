@@ -1447,8 +1447,8 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
             S_o = np.where(N_o > 0, S - np.bincount(xs[i], ys[i], minlength=len(K)), 0.0)
         Kq = K[feat[i]]                                                               # (T_i, bins)
         num, den = Kq @ S_o, Kq @ N_o
-        # far from every other sample den is tiny but still exact; 0 only if no other sample
-        # exists (or its weight underflows)
+        # far from every other sample den is tiny but accurate (a sum of positive weights over
+        # exact counts: nothing cancels); 0 only if no other sample exists or its weight underflows
         v = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)                # Eq. (4)
         V.append(v)
         # A_t^i = G_t^i - V(s_t^i)
