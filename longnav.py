@@ -16,26 +16,26 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
     torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft, rl, eval and
                                                         # table use every core by default: --ranks)
 
-Reading guide: the paper's core first, in pipeline order (config, world, camera, environment,
-demonstrator, vision encoder, model, rollout, imitation, HAPO, PPO, training), then one appendix of
-machinery (ranks and their launcher, perception pretraining, caches and checkpoints, metrics and
-progress lines, evaluation seeds and the table, pictures, bench, CLI), which the core reaches only
-through named helpers: the ranks' (my_share, gather_ranks, all_cat, sum_ranks, sync_grads,
-broadcast_weights, shared), pretrain_encoder, the demonstrations' cache (cached_demos, demos_key),
-the checkpoints' (digest, save_checkpoint, save_interrupted, load_checkpoint, make_command,
-start_notes, run_name), the metrics' (Progress, log_metrics, RLMeter), scored, and the reports
-(describe, instruction_check, report_sft, report_rl). A line implementing the paper's equation n
-says "Eq. (n)", the equation written out in its docstring or the comment above it:
-    (1) a_t ~ pi(. | s_t)          rollout           (2) multi-turn history     Policy.step, KVCache
-    (3) A = G - V, G               hapo_advantages, discounted_returns
-    (4) leave-one-out kernel V     hapo_advantages   (9) the Gaussian kernel    hapo_advantages
-    (5) x_t = E(v_t), e = D(a)     Encoder, Policy.tokens
-    (6) f_t = m_t x_t, the mask    Pruner            (7) the state s_t          Policy.tokens
-    (8) sampling a_t               rollout           (10) L_IL                  il_loss, il_step
-    (11) J_HAPO                    ppo_terms, clipcov, ppo_loss, ppo_update (batch-normalised A:
-                                   hapo_advantages); Section IV-C's stages: stage_sft, stage_rl
-Read first (the core path): Policy, Pruner, rollout, hapo_advantages, ppo_terms, ppo_loss and
-rl_update, whose body is the paper's algorithm: rollout, buffer, HAPO advantages, PPO update.
+Reading guide. The method comes first, in the paper's order; a reader who stops at Appendix A has
+read all of it. A line implementing the paper's equation n says "Eq. (n)", the equation above it.
+  1. The task (Sec. III-A)          NavEnv: reset, step, the dense reward, success and SPL
+  2. The rollout (Sec. III-B, IV-A) Encoder: x_t = E(v_t) (Eq. 5); Pruner: the mask m_t (Eq. 6);
+                                    Policy.tokens: the state s_t (Eq. 7); KVCache, Policy.step:
+                                    the multi-turn policy (Eq. 2); sample: a_t ~ pi (Eq. 1, 8)
+  3. HAPO (Sec. III-C, IV-B)        discounted_returns: G (Eq. 3); kernel_features: f and K
+                                    (Eq. 9); baseline: the leave-one-out V (Eq. 4);
+                                    hapo_advantages: A = G - V, whitened (Eq. 3, 11)
+  4. Training (Sec. IV-C)           il_loss, il_step (Eq. 10); ppo_terms, clipcov, ppo_loss,
+                                    ppo_update (Eq. 11); stage_sft, rl_update, stage_rl
+  Appendix A, the world (Habitat's stand-in): the house, its physics, the occupancy grid and its
+    geodesic fields, the camera, the episodes, the demonstrator, the encoder's pretraining.
+  Appendix B, the machinery: ranks, caches and checkpoints, metrics and reports, evaluation
+    records and the table, pictures, the bench, the CLI.
+The method reaches the appendices through these names only: episode, demonstrate,
+pretrain_encoder (A); my_share, gather_ranks, all_cat, sum_ranks, sync_grads, broadcast_weights,
+shared (the ranks' shares); cached_demos, demos_key, digest, save_checkpoint, save_interrupted,
+load_checkpoint, make_command, start_notes, run_name (files); Progress, log_metrics, RLMeter,
+scored, describe, instruction_check, report_sft, report_rl (what a run prints and records).
 """
 import argparse
 import contextlib
@@ -55,6 +55,7 @@ import zlib
 from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
+from typing import NamedTuple
 
 import numpy as np
 import pymunk
@@ -129,38 +130,10 @@ class Config:
                       lo=1)
     strips: int = _opt(4, "visual tokens per frame: the frame cut into this many column strips",
                        lo=1)
-
-
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Config):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
-                       choices=f.metadata["choices"], help=f.metadata["help"])
-    cfg = Config(**vars(p.parse_args(argv)))
-    for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
-        v = getattr(cfg, f.name)
-        lo = f.metadata["lo"]
-        hi = f.metadata["hi"]
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(v, float) and not math.isfinite(v):
-            p.error(f"{flag} {v} must be a finite number")
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            p.error(f"{flag} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
-    if cfg.d_model % cfg.heads or (cfg.d_model // cfg.heads) % 2:
-        p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads} into heads of "
-                f"an even width (RoPE turns pairs of channels)")
-    if IMG_W % cfg.strips or (IMG_W // cfg.strips) % 4:
-        p.error(f"--strips {cfg.strips} must cut the {IMG_W} columns into strips of a multiple of "
-                f"4 columns (the encoder's 4 x 4 patches): 1, 2, 4, 8 or 16")
-    if cfg.ranks > cfg.batch:
-        p.error(f"--ranks {cfg.ranks} needs --batch of at least as many trajectories "
-                f"(got {cfg.batch})")
-    return cfg
-
-
-# ============================================================================ world
-# The paper's task constants (Habitat ObjectNav defaults, Section V and appendix).
+# ============================================================================ 1. the task
+# Sec. III-A, ObjectNav: in a house never seen, find an object of the instruction's category and
+# STOP near it, within a step budget. The actions and constants are Habitat's ObjectNav defaults
+# (Section V and the appendix); the house itself is Appendix A.
 ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
 STOP, FORWARD, LEFT, RIGHT = range(4)
 STEP_M, TURN_DEG = 0.25, 30                  # a forward step (m), a turn (degrees)
@@ -168,6 +141,936 @@ AGENT_R, CAM_H, HFOV_DEG = 0.18, 0.88, 79.0  # the agent's radius, camera height
 SUCCESS_M = 1.0                              # success: STOP this near the target (geodesic, m)
 EVAL_STEPS, RL_STEPS = 500, 350              # step budgets: evaluation, RL training
 SLACK, SPL_BONUS = 0.01, 2.5                 # dense reward: cost per step, final bonus x SPL
+CATEGORIES = ("bed", "sofa", "tv_monitor", "plant", "chair", "toilet")  # the paper's six (HM3D)
+TRAIN_SEEDS, EVAL_SEEDS, CHECK_SEEDS = 1_000_000, 0, 500_000  # episode seeds: training from 10^6
+#                            up, evaluation from 0 up, the SFT instruction check from 500,000
+
+
+class NavEnv:
+    """ObjectNav in a pymunk house, gymnasium-style: reset(seed) -> (obs, info); step(action) ->
+    (obs, reward, terminated, truncated, info). obs: {"rgb": (IMG_H, IMG_W, 3) uint8,
+    "instruction": category index}; info: geodesic "distance" d to the object, "success", "spl",
+    "oracle_horizon", "steps". STOP terminates; max_steps truncates. The paper's appendix reward:
+    r_t = -(d_t - d_{t-1}) - 0.01, and 2.5 SPL on the last step, SPL = S l / max(p, l) with p the
+    path walked and l the shortest path into the success region (the start's d minus 1 m)."""
+
+    def __init__(self, max_steps=EVAL_STEPS):
+        self.max_steps, self.done = max_steps, True
+
+    def reset(self, seed):
+        self.house, self.grid, self.category, self.goal, start, self.oracle = episode(seed)
+        self.body = Body(self.house)
+        self.body.place(*start)
+        self.steps, self.path, self.done, self.success = 0, 0.0, False, False  # a new episode
+        self.d = float(self.grid.lookup(self.goal, self.body.pos)[0])
+        # the shortest path into the success region (Habitat: to a goal view point)
+        self.l = self.d - SUCCESS_M
+        return self._obs(), self._info()
+
+    def _obs(self):
+        rgb, self.seen, _ = render(self.body, self.house)
+        return {"rgb": rgb, "instruction": CATEGORIES.index(self.category)}
+
+    @property
+    def sees_target(self):
+        """Does the current frame show an object of the target category? (the grounding label)"""
+        return any(c == self.category for c, *_ in self.seen)
+
+    def _info(self):
+        spl = self.success * self.l / max(self.path, self.l)
+        return {"distance": self.d, "success": self.success, "spl": spl,
+                "oracle_horizon": self.oracle, "steps": self.steps}
+
+    def step(self, action):
+        if self.done:
+            raise RuntimeError("step() after the episode ended: call reset() first")
+        if not isinstance(action, (int, np.integer)) or not 0 <= action < len(ACTIONS):
+            raise ValueError(f"action must be an int in 0..3 {ACTIONS}, got {action!r}")
+        before = self.body.pos
+        self.body.act(int(action))
+        self.path += math.dist(before, self.body.pos)
+        d_prev = self.d
+        self.d = float(self.grid.lookup(self.goal, self.body.pos)[0])
+        if not math.isfinite(self.d):  # squeezed into a gap narrower than a grid cell: no free
+            self.d = d_prev            # cell around it, so hold the last distance (no progress)
+        self.steps += 1
+        terminated = action == STOP
+        truncated = not terminated and self.steps >= self.max_steps
+        self.success = bool(terminated and self.d <= SUCCESS_M)
+        reward = -(self.d - d_prev) - SLACK                 # the paper's appendix: dense shaping
+        self.done = terminated or truncated
+        info = self._info()
+        if self.done:
+            reward += SPL_BONUS * info["spl"]                                  # r_T += 2.5 SPL
+        return self._obs(), float(reward), terminated, truncated, info
+
+
+BINS = ("<50", "50-200", ">200")  # the paper's oracle-horizon bins
+
+
+def horizon_bin(h):
+    if h < 50:
+        return "<50"
+    return "50-200" if h <= 200 else ">200"
+
+
+def summarize(episodes):
+    """SR and SPL (percent), overall and per oracle-horizon bin, as the paper's multi-turn table."""
+    def m(eps):
+        n = len(eps)
+        sr = 100 * float(np.mean([e["success"] for e in eps])) if n else 0.0
+        spl = 100 * float(np.mean([e["spl"] for e in eps])) if n else 0.0
+        return dict(sr=sr, spl=spl, episodes=n)
+    out = m(episodes)
+    out["bins"] = {b: m([e for e in episodes if horizon_bin(e["oracle"]) == b]) for b in BINS}
+    return out
+
+
+# ============================================================================ 2. the rollout
+# Sec. IV-A. Each step: the frame v_t through the frozen encoder E (Eq. 5), pruning of its tokens
+# against the history (Eq. 6), the state s_t (Eq. 7) fed to the multi-turn policy, whose KV cache
+# holds every earlier step (Eq. 2), and a_t sampled from pi (Eq. 8). As the paper's VLM brings a
+# pretrained vision tower, frozen while the language model learns to act, E is pretrained on the
+# camera's free labels (Appendix A: pretrain_encoder) and then frozen: a frame's features are
+# computed once, for pruning (Eq. 6), the policy and PPO.
+FEAT = 64                         # width of one visual feature x_t (per strip)
+START = len(ACTIONS)              # the "previous action" token of the first step
+
+
+class Encoder(nn.Module):
+    """E (Eq. 5): a frame (N, H, W, 3) uint8 -> P features (N, P, FEAT), one per column strip.
+    Each 4 x 4 pixel patch goes through one small shared layer (a colour detector), the strip's
+    patch features are mixed into one vector, and a LayerNorm without weights keeps every feature
+    at one scale, so cosine similarities (pruning) and the projector see comparable vectors."""
+
+    def __init__(self, strips=4):
+        super().__init__()
+        self.strips = strips
+        self.pix = nn.Linear(4 * 4 * 3, 32)
+        self.patch = nn.Linear(32 * (IMG_H // 4) * (IMG_W // strips // 4), FEAT)
+
+    def forward(self, frames):
+        N, P = frames.shape[0], self.strips
+        # pixel (row, col) = (4 i + a, (W / P) p + 4 j + b): split rows into (i, a) and columns
+        # into (p, j, b), then order (strip p, patch i, j, pixel a, b, rgb): one view, no copy
+        # until the permute, and each patch's 48 values become one row of the shared layer
+        pix = frames.view(N, IMG_H // 4, 4, P, IMG_W // P // 4, 4, 3)
+        pix = pix.permute(0, 3, 1, 4, 2, 5, 6)
+        pix = pix.flatten(4).float().div(255).sub(0.5)                    # (N, P, H/4, W/4P, 48)
+        x = self.patch(F.gelu(self.pix(pix)).flatten(2))
+        return F.layer_norm(x, (FEAT,))                                   # x_t = E(v_t), Eq. (5)
+
+
+def kept_first(keep):
+    """Per row, the order of columns that puts the kept ones first, in their own order (a stable
+    sort): how a ragged batch appends only what it keeps (Pruner, Policy.step)."""
+    return torch.argsort((~keep).to(torch.int8), dim=1, stable=True)
+
+
+class Pruner:
+    """Online token pruning (Eq. 6) for a batch of rows, each an episode: a visual token is kept
+    iff the maximum cosine similarity of its frozen-encoder feature x_t to the kept visual tokens
+    of the row's earlier steps is below delta. Causal by construction; the first frame is always
+    kept whole; delta >= 1 keeps everything.
+
+    Where we depart from the paper: Eq. (6) compares x_t with the cached attention keys k_1..t-1,
+    by their raw product; we compare it with the kept frozen-encoder features, by the cosine. A key
+    depends on the weights being trained, a frozen feature does not, so a trajectory's mask is
+    fixed once recorded and imitation and PPO can replay it exactly, in SFT and RL alike."""
+
+    def __init__(self, rows, delta, max_steps, strips, device="cpu"):
+        self.delta = delta
+        self.P = strips
+        # room for every step's P tokens: a step writes all P at n.. and keeps the kept ones
+        self.hist = torch.zeros(rows, (max_steps + 1) * strips, FEAT, device=device)
+        self.n = torch.zeros(rows, dtype=torch.long, device=device)  # kept tokens held per row
+
+    def reset(self, r):
+        self.n[r] = 0  # row r starts an episode: no history
+
+    def __call__(self, x, live):
+        """x: this step's frozen-encoder features (B, P, FEAT); live: rows still running."""
+        feats = F.normalize(x, dim=-1)
+        rows = x.shape[0]
+        if self.delta >= 1.0:
+            return live[:, None].expand(rows, self.P).clone()
+        N = int(self.n.max())
+        keep = torch.ones(rows, self.P, dtype=torch.bool, device=feats.device)
+        if N:
+            # m_t = 1(max_j cos(x_t, x_j) < delta); plainly, for row b and its token p:
+            #     keep[b, p] = max(cos(x_t[b, p], h) for h in hist[b, :n[b]]) < delta
+            # Batched, every row is compared with the widest row's N slots; slots at or past a
+            # row's own n (an earlier episode of the row, or last step's dropped tokens) get
+            # -2.0, below any cosine, which takes them out of the max
+            sim = feats @ self.hist[:, :N].transpose(1, 2)                       # (B, P, N)
+            stale = torch.arange(N, device=feats.device) >= self.n[:, None, None]
+            sim.masked_fill_(stale, -2.0)
+            keep = sim.amax(-1) < self.delta                                      # Eq. (6)
+        keep &= live[:, None]
+        # append: all P features at n.., the kept ones first, and n advances by the kept count
+        # only, so the dropped tail is overwritten next step
+        order = kept_first(keep)
+        idx = self.n[:, None] + torch.arange(self.P, device=feats.device)
+        each = torch.arange(rows, device=feats.device)[:, None]
+        self.hist[each, idx] = feats.gather(1, order[..., None].expand_as(feats))
+        self.n += keep.sum(1)
+        return keep
+
+
+def prune_masks(trajectories, delta, rows=32):
+    """The masks a rollout records for each trajectory's features (T_i, P, FEAT), `rows` at a time
+    as the rollout does (similar lengths together: little padding)."""
+    out = [None] * len(trajectories)
+    order = sorted(range(len(trajectories)), key=lambda i: len(trajectories[i]))
+    for idx in (order[s:s + rows] for s in range(0, len(order), rows)):
+        T = torch.tensor([len(trajectories[i]) for i in idx])
+        x = torch.zeros(len(idx), int(T.max()), *trajectories[idx[0]].shape[1:])
+        for r, i in enumerate(idx):
+            x[r, :T[r]] = torch.as_tensor(trajectories[i])
+        p = Pruner(len(idx), delta, x.shape[1], x.shape[2])
+        keep = torch.stack([p(x[:, t], t < T) for t in range(x.shape[1])], 1).numpy()
+        for r, i in enumerate(idx):
+            out[i] = keep[r, :T[r]]
+    return out
+
+
+class KVCache:
+    """The conversation so far (Eq. 2): every layer's keys and values of a batch of rows,
+    pre-allocated, row r holding n[r] tokens. A step appends each row's new tokens at n[r]..
+    (begin, then insert in each layer), attends to everything before, and advances n by the
+    tokens it kept. Keys are stored after RoPE: each is rotated once by its own step's angle, and
+    a score depends only on the difference of the two angles, so later steps never rotate the
+    history again."""
+
+    def __init__(self, layers, rows, max_steps, strips, heads, head_dim, device):
+        # a conversation holds at most 1 + max_steps (P + 1) tokens (the instruction, then per
+        # step P visual and one action token); every row writes the batch's widest step (up to
+        # P + 2 tokens, its own and then padding), so a full row needs P + 2 slots beyond
+        capacity = 1 + max_steps * (strips + 1) + strips + 2
+        self.k = torch.zeros(layers, rows, capacity, heads, head_dim, device=device)
+        self.v = torch.zeros_like(self.k)
+        self.n = torch.zeros(rows, dtype=torch.long, device=device)
+
+    def reset(self, r):
+        self.n[r] = 0  # row r starts an episode: its old slots are never read again
+
+    def begin(self, width):
+        """This step writes `width` tokens a row at slots n.. n + width - 1. Returns the mask
+        (B, width, L): slot idx sees its row's slots 0..idx, the history and this step's tokens
+        before it, never a stale one (an earlier episode's, or padding the next step overwrites)."""
+        self.idx = self.n[:, None] + torch.arange(width, device=self.n.device)
+        return torch.arange(int(self.idx.max()) + 1, device=self.n.device) <= self.idx[:, :, None]
+
+    def insert(self, layer, k, v):
+        """Write this step's keys and values (B, width, heads, head_dim) of one layer; return the
+        layer's keys and values up to the last slot written."""
+        rows = torch.arange(len(self.n), device=k.device)[:, None]
+        self.k[layer][rows, self.idx] = k
+        self.v[layer][rows, self.idx] = v
+        end = int(self.idx.max()) + 1
+        return self.k[layer][:, :end], self.v[layer][:, :end]
+
+    def advance(self, kept):
+        self.n += kept
+
+
+def rope(x, pos):
+    """RoPE over the step index: channel pairs of q and k (B, S, heads, head_dim) turn by angles
+    proportional to the step pos (B, S), so a score depends on how many steps apart two tokens
+    are, and a step's tokens share one position (as Qwen2-VL's M-RoPE gives a frame one)."""
+    hd = x.shape[-1]
+    angle = pos[..., None, None].float() / 100 ** (torch.arange(0, hd, 2, device=x.device) / hd)
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    c, s = angle.cos(), angle.sin()
+    return torch.stack([x1 * c - x2 * s, x1 * s + x2 * c], -1).flatten(-2)
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block; with a cache, its new keys and values go in first."""
+
+    def __init__(self, d, heads):
+        super().__init__()
+        self.heads = heads
+        self.ln1 = nn.LayerNorm(d)
+        self.ln2 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
+
+    def forward(self, x, pos, mask, cache=None, layer=0):
+        B, S, d = x.shape                                          # mask: (B, S, L), None = causal
+        q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.heads, d // self.heads).unbind(2)
+        q, k = rope(q, pos), rope(k, pos)                          # cached keys: stored rotated
+        if cache is not None:
+            k, v = cache.insert(layer, k, v)
+        attn_mask = None if mask is None else mask[:, None]
+        y = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
+                                           attn_mask=attn_mask, is_causal=mask is None)
+        x = x + self.proj(y.transpose(1, 2).reshape(B, S, d))
+        return x + self.mlp(self.ln2(x))
+
+
+class Policy(nn.Module):
+    """A tiny decoder-only VLA. An episode is one conversation (Eq. 2): the instruction token, then
+    per step t the kept visual tokens f_t of frame v_t (Eq. 5-7), each a strip's x_t through a
+    trainable projector (a VLM's merger), and the token e_{t-1} of the previous action, at which
+    pi(. | s_t) is read (Eq. 8). Where we depart from the paper: e_{t-1} also carries the goal, as
+    a multi-turn prompt restates it (our small policy, trained from scratch, did not learn to read
+    a goal given once). Every token has its step index (RoPE) and its slot (which strip, action or
+    instruction), so removing pruned tokens never changes what the rest mean."""
+
+    def __init__(self, d_model=64, layers=2, heads=2, strips=4):
+        super().__init__()
+        self.dims = dict(d_model=d_model, layers=layers, heads=heads, strips=strips)
+        self.P = strips
+        self.slot_act = strips           # slots: the strips 0..P-1, then e, then I
+        self.slot_instr = strips + 1
+        self.encoder = Encoder(strips).requires_grad_(False)             # E, pretrained and frozen
+        self.proj = nn.Sequential(nn.Linear(FEAT, d_model), nn.GELU(),
+                                  nn.Linear(d_model, d_model))           # as a VLM's merger
+        self.act = nn.Embedding(len(ACTIONS) + 1, d_model)             # D: previous action, START
+        self.instr = nn.Embedding(len(CATEGORIES), d_model)
+        self.slot = nn.Embedding(strips + 2, d_model)
+        self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
+        self.ln = nn.LayerNorm(d_model)
+        self.head = nn.Linear(d_model, len(ACTIONS) + 1)               # + "target in view"
+        # Slots start small (GPT's 0.02); the goal and previous action at unit scale: with a 0.02
+        # goal embedding the policy never learned to read it (p(STOP) was the same for any goal).
+        nn.init.normal_(self.slot.weight, std=0.02)
+
+    @property
+    def device(self):
+        return self.head.weight.device
+
+    def trainable(self):
+        return [p for p in self.parameters() if p.requires_grad]
+
+    @torch.no_grad()
+    def encode(self, frames, chunk=4096):
+        """x_t = E(v_t) (Eq. 5) for frames (N, H, W, 3) uint8, numpy or torch: (N, P, FEAT)."""
+        frames = torch.as_tensor(frames)
+        parts = [self.encoder(frames[i:i + chunk].to(self.device))
+                 for i in range(0, len(frames), chunk)]
+        return torch.cat(parts)
+
+    def tokens(self, feats, prev, t, keep, cat):
+        """Tokens of N steps (N, P + 2, d), their validity and step index: [instruction (valid at
+        t = 0 only), P visual tokens (valid where kept; only those are projected), previous
+        action]. Together with the cache of earlier steps, the state of Eq. (7):
+        s_t = {k_1..t-1, v_1..t-1, e_{t-1}, f_t}."""
+        N, s = feats.shape[0], self.slot.weight
+        vis = torch.zeros(N, self.P, s.shape[1], device=s.device)
+        # f_t = m_t x_t: only the kept visual tokens exist
+        vis[keep] = self.proj(feats[keep])                                   # Eq. (6)
+        instruction = self.instr(cat) + s[self.slot_instr]
+        # e_{t-1} = D(a_{t-1}), with the goal restated
+        e = self.act(prev) + self.instr(cat) + s[self.slot_act]             # Eq. (5)
+        x = torch.cat([instruction[:, None], vis + s[:self.P], e[:, None]], 1)       # Eq. (7)
+        valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
+        return x, valid, t[:, None].expand(valid.shape)
+
+    def trunk(self, x, pos, mask, cache=None):
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, pos, mask, cache, i)
+        return self.head(self.ln(x))
+
+    def new_cache(self, rows, max_steps):
+        d, h = self.dims["d_model"], self.dims["heads"]
+        return KVCache(len(self.blocks), rows, max_steps, self.P, h, d // h, self.device)
+
+    @torch.no_grad()
+    def step(self, cache, feats, prev, t, keep, cat, live):
+        """Eq. (2) for a batch of rows, the history read from the cache: pi(. | I, v_1..t-1,
+        a_1..t-1, v_t) as the action logits (B, 4). Only each row's new tokens are computed."""
+        x, valid, pos = self.tokens(feats, prev, t, keep, cat)                  # Eq. (7)
+        valid &= live[:, None]
+        k = valid.sum(1)
+        order = kept_first(valid)[:, :int(k.max())]  # each row's new tokens, cut to the widest
+        x = x.gather(1, order[..., None].expand(-1, -1, x.shape[-1]))
+        pos = pos.gather(1, order)
+        logits = self.trunk(x, pos, cache.begin(order.shape[1]), cache)          # Eq. (2)
+        cache.advance(k)
+        # pi(. | s_t) is read at the row's last new token, e_{t-1}
+        return logits[torch.arange(len(k)), (k - 1).clamp(min=0), :len(ACTIONS)]
+
+    def forward(self, episodes, padded=None):
+        """One causal pass over whole recorded episodes (teacher forcing, PPO), from their recorded
+        features "feats" and kept-token masks "keep": no KV cache, since the masks fix which tokens
+        exist, so the pass computes what the rollout's cached steps computed (the tests prove it).
+        Returns per-token action logits (B, L, 4), the mask (B, L) of the action tokens (in step
+        order) and the grounding logit (B, L): does the step's frame show the target?"""
+        dev = self.device
+        T = [len(e["actions"]) for e in episodes]
+
+        def all_steps(k):
+            return torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
+        feats = all_steps("feats")
+        acts = all_steps("actions")
+        keep = all_steps("keep")
+        t = torch.as_tensor(np.concatenate([np.arange(n) for n in T]), device=dev)
+        prev = acts.roll(1)                                                    # a_{t-1}; START at 0
+        prev[t == 0] = START
+        cat = torch.as_tensor(np.repeat([e["cat"] for e in episodes], T), device=dev)
+        x, valid, pos = self.tokens(feats, prev, t, keep, cat)
+        is_act = torch.zeros_like(valid)
+        is_act[:, -1] = True
+        seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens
+                zip(*(z.split(T) for z in (x, pos, is_act, valid)))]
+        L = max(len(x_) for x_, _, _ in seqs)
+
+        def pad(z):  # to L rows, at the end
+            return F.pad(z, (0, 0) * (z.dim() - 1) + (0, L - len(z)))
+        if padded is None:  # one padded pass keeps a GPU busy
+            padded = dev.type == "cuda"
+        if padded:
+            x_ = torch.stack([pad(s[0]) for s in seqs])
+            p_ = torch.stack([pad(s[1]) for s in seqs])
+            logits = self.trunk(x_, p_, None)  # padding at the end: causal attention never reads it
+        else:  # on a CPU one causal pass per episode: attention costs sum L_i^2, not B max L_i^2
+            logits = torch.stack([pad(self.trunk(x_[None], p_[None], None)[0])
+                                  for x_, p_, _ in seqs])
+        is_act = torch.stack([pad(a_) for _, _, a_ in seqs])
+        return logits[..., :len(ACTIONS)], is_act, logits[..., -1]
+
+
+def sample(p, u):
+    """a_t ~ pi_theta(. | s_t) (Eq. 1, 8) for rows of action probabilities p (B, 4), by the inverse
+    CDF: the first action whose cumulative probability exceeds u ~ U(0, 1), u scaled by the row's
+    total (float probabilities need not sum to exactly 1)."""
+    return (np.cumsum(p, 1) < u[:, None] * p.sum(1, keepdims=True)).sum(1)          # Eq. (8)
+
+
+@torch.no_grad()
+def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=None):
+    """Batched multi-turn rollout: up to `rows` episodes step together, one forward per step; a
+    finished row takes the next seed. Each episode draws from its own generator, seeded by its
+    key, so what it does never depends on the rows or the rank it ran beside. Returns one dict per
+    seed: actions, log-probs, rewards, success, SPL, ...; with record, also the features and masks
+    that make PPO's one-pass recomputation exact without re-encoding a pixel."""
+    policy.eval()
+    dev = policy.device
+    B = min(rows, len(seeds))
+    envs = [NavEnv(max_steps) for _ in range(B)]
+    cur = [None] * B                 # each row's episode in progress (None: the row is idle)
+    out = [None] * len(seeds)
+    todo = deque(enumerate(zip(seeds, keys)))
+    cache = policy.new_cache(B, max_steps)
+    pruner = Pruner(B, delta, max_steps, policy.P, dev)
+    frames = np.zeros((B, IMG_H, IMG_W, 3), np.uint8)
+    prev, t, cat = (torch.zeros(B, dtype=torch.long, device=dev) for _ in range(3))
+    progress = Progress(len(seeds), label, "episodes", per_rank=True) if label else None
+
+    def start(r):
+        cur[r] = None
+        if todo:
+            i, (s, key) = todo.popleft()
+            obs, info = envs[r].reset(s)
+            cache.reset(r)
+            pruner.reset(r)
+            t[r], prev[r], cat[r] = 0, START, obs["instruction"]
+            frames[r] = obs["rgb"]
+            cur[r] = dict(index=i, seed=s, rng=np.random.default_rng(key), cat=obs["instruction"],
+                          oracle=info["oracle_horizon"], feats=[], keep=[], actions=[], logp=[],
+                          rewards=[], dist=[info["distance"]])
+    for r in range(B):
+        start(r)
+    done = 0
+    while any(c is not None for c in cur):
+        live = torch.tensor([c is not None for c in cur], device=dev)
+        x = policy.encode(frames)                                                    # Eq. (5)
+        keep = pruner(x, live)                                                       # Eq. (6)
+        logits = policy.step(cache, x, prev, t, keep, cat, live)                    # Eq. (2)
+        logp = F.log_softmax(logits.float(), -1).cpu()
+        if record:  # to the host once per step, not once per row
+            x = x.cpu().numpy()
+            keep = keep.cpu().numpy()
+        u = np.array([c["rng"].random() if c else 0.0 for c in cur])  # the episode's own draw
+        a = sample(logp.exp().numpy(), u)                                            # Eq. (8)
+        for r, c in enumerate(cur):
+            if c is None:
+                continue
+            if record:
+                c["feats"].append(x[r])
+                c["keep"].append(keep[r])
+            obs, rew, term, trunc, info = envs[r].step(int(a[r]))
+            c["actions"].append(int(a[r]))
+            c["logp"].append(float(logp[r, a[r]]))
+            c["rewards"].append(rew)
+            c["dist"].append(info["distance"])
+            if term or trunc:
+                c.update(success=info["success"], spl=info["spl"], steps=info["steps"])
+                del c["rng"]
+                out[c.pop("index")] = {k: np.array(v) if isinstance(v, list) else v
+                                       for k, v in c.items()}
+                done += 1
+                start(r)
+                if progress:
+                    sr = 100 * np.mean([o["success"] for o in out if o is not None])
+                    progress.update(done, SR=sr)
+            else:
+                frames[r] = obs["rgb"]
+                prev[r] = int(a[r])
+                t[r] = t[r] + 1
+    return out
+
+
+# ============================================================================ 3. HAPO
+# Sec. III-C, IV-B: critic-free advantages A = G - V, V a leave-one-out kernel regression of the
+# returns over the rollout buffer, whose kernel says which steps are alike.
+def discounted_returns(r, gamma):
+    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 3), by the recursion G_t = r_t + gamma G_{t+1}."""
+    G = np.zeros(len(r))
+    acc = 0.0
+    for t in range(len(r) - 1, -1, -1):
+        acc = r[t] + gamma * acc                                                  # Eq. (3)
+        G[t] = acc
+    return G
+
+
+def kernel_features(kernel, sigma, lens, groups=None, dists=None):
+    """f(s_t) of every step of trajectories of lengths `lens` as an integer bin, and K tabulated
+    over the bins (Eq. 4, 9). Gaussian (Eq. 9): the time step t (`timestep`, the paper's) or the
+    steps still to walk, round(d_t / STEP_M) from the geodesic distances `dists` (`distance`);
+    `trajectory`: the episode in `groups` (GRPO's group); `constant`: one bin (sigma = inf)."""
+    if kernel in GAUSSIAN:
+        if kernel == "timestep":
+            feat = [np.arange(n) for n in lens]
+        elif dists is None:
+            raise ValueError("the distance kernel needs each trajectory's distances (dists)")
+        else:
+            feat = [np.round(np.asarray(d, float)[:n] / STEP_M).astype(int)
+                    for d, n in zip(dists, lens)]
+        b = np.arange(max(f.max() for f in feat) + 1)
+        # K(f, f') = exp(-|f - f'|^2 / (2 sigma^2)), tabulated once over the integer bins
+        K = np.exp(-(b[:, None] - b[None]) ** 2 / (2 * sigma ** 2))                 # Eq. (9)
+    elif kernel == "trajectory":
+        _, gid = np.unique(np.asarray(groups), return_inverse=True)
+        K = np.eye(gid.max() + 1)
+        feat = [np.full(n, g) for n, g in zip(lens, gid)]
+    elif kernel == "constant":
+        K = np.ones((1, 1))
+        feat = [np.zeros(n, int) for n in lens]
+    else:
+        raise ValueError(f"unknown kernel {kernel!r}")
+    return feat, K
+
+
+def baseline(G, feat, K, n_new, loo=True, outcome=False):
+    """V(s_t^i) (Eq. 4) at every step of the buffer's last n_new trajectories, from their returns G
+    and features `feat`, K from kernel_features. The samples: every step (G_t', f(s_t')) or, with
+    outcome, one per trajectory (G_0, f(s_0)); loo leaves the trajectory out (j != i). Where no
+    other sample weighs (a lone trajectory or group, an underflow) V = 0, as verl's RLOO."""
+    xs = [f[:1] for f in feat] if outcome else feat                            # sample features
+    ys = [g[:1] for g in G] if outcome else G                                  # sample targets
+    # V(s_t^i) = sum_{j != i} sum_t' K(f(s_t^i), f(s_t'^j)) G_t'^j / sum_{j != i} sum_t' K(...);
+    # plainly, for step t of trajectory i:
+    #     num = den = 0
+    #     for j, (x_j, y_j) in enumerate(zip(xs, ys)):
+    #         if j != i:
+    #             for x, y in zip(x_j, y_j):
+    #                 num, den = num + K[feat[i][t], x] * y, den + K[feat[i][t], x]
+    #     V = num / den
+    # K depends on a sample only through its bin, so the double sum over (j, t') collapses into
+    # per-bin totals S[b] = sum of G in bin b and counts N[b]: numerator K[f] @ S, denominator
+    # K[f] @ N, for the cost of (steps) x (bins)
+    S = np.bincount(np.concatenate(xs), np.concatenate(ys), minlength=len(K))
+    N = np.bincount(np.concatenate(xs), minlength=len(K))
+    V = []
+    for i in range(len(G) - n_new, len(G)):
+        S_o, N_o = S, N
+        if loo:  # j != i: the others' totals, trajectory i's own samples taken out bin by bin
+            N_o = N - np.bincount(xs[i], minlength=len(K))                # exact: counts
+            S_o = np.where(N_o > 0, S - np.bincount(xs[i], ys[i], minlength=len(K)), 0.0)
+        Kq = K[feat[i]]                                                               # (T_i, bins)
+        num, den = Kq @ S_o, Kq @ N_o
+        # far from every other sample den is tiny but accurate (a sum of positive weights over
+        # exact counts: nothing cancels); 0 only if no other sample exists or its weight underflows
+        V.append(np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0))           # Eq. (4)
+    return V
+
+
+def whiten(A):
+    """Eq. (11)'s A_norm = (A - mean(A | B)) / std(A | B) over the batch's steps (REINFORCE++'s
+    global normalisation, verl's unbiased variance). Where we depart from the paper: eps inside
+    the root, as verl; the paper's "/ std + eps" would not guard the division."""
+    flat = np.concatenate(A)
+    var = flat.var(ddof=1) if len(flat) > 1 else 0.0
+    return [(a - flat.mean()) / np.sqrt(var + 1e-8) for a in A]                      # Eq. (11)
+
+
+def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma=0.95, loo=True,
+                    dists=None):
+    """Horizon-adaptive advantages (Eq. 3, 4, 9, 11) of the last n_new trajectories of a buffer:
+    per trajectory its rewards, its group (episode) and, for the distance kernel, its geodesic
+    distances. Returns (whitened A, G, V) for the new trajectories, one array each."""
+    G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]         # Eq. (3)
+    feat, K = kernel_features(kernel, sigma, [len(g) for g in G], groups, dists)
+    V = baseline(G, feat, K, n_new, loo)                                            # Eq. (4)
+    G = G[len(G) - n_new:]
+    # A_t^i = G_t^i - V(s_t^i)
+    A = [g - v for g, v in zip(G, V)]                                               # Eq. (3)
+    return whiten(A), G, V
+
+
+# The special cases the tests prove: REINFORCE++ is hapo_advantages with the constant kernel and
+# no leave-one-out; GRPO scores each trajectory once (baseline(outcome=True)) with the trajectory
+# kernel, no leave-one-out, and standardises per group (group_standardise); RLOO is the same with
+# leave-one-out and no normalisation.
+def group_standardise(A, groups):
+    """GRPO's normalisation: per group, (A - mean) / (std + 1e-6), unbiased std, each trajectory
+    once. Unlike verl, a trajectory alone in its group keeps its A, which without leave-one-out
+    is 0 (its own baseline: no signal), where verl's GRPO passes the raw score."""
+    A = list(A)
+    groups = np.asarray(groups)
+    for g in np.unique(groups):
+        mine = np.flatnonzero(groups == g)
+        if len(mine) < 2:
+            continue
+        # each trajectory once: its steps weigh 1 / |tau_i|
+        w = np.concatenate([np.full(len(A[i]), 1 / len(A[i])) for i in mine])
+        a = np.concatenate([A[i] for i in mine])
+        mean = (w * a).sum() / len(mine)
+        std = np.sqrt((w * (a - mean) ** 2).sum() / (len(mine) - 1))
+        for i in mine:
+            A[i] = (A[i] - mean) / (std + 1e-6)
+    return A
+
+
+# ============================================================================ 4. training
+# Sec. IV-C: an imitation warm-up on demonstrations (Eq. 10), then multi-turn RL with HAPO's
+# advantages in a dual-clip PPO objective (Eq. 11).
+# ---------------------------------------------------------------- imitation (Eq. 10)
+CURATED_STEPS = 400  # "uniform" draws lengths 0-400 of the demonstrations (truncated at 500)
+
+
+class LengthSampler:
+    """Which demonstrations go into a batch. "uniform" (appendix, SFT data curation): a length bin
+    of 50 steps below CURATED_STEPS uniformly, then a demo inside it, so long searches weigh as
+    much as short ones and the policy does not learn to stop at the typical length; longer ones
+    (many of them failures at the budget) are never drawn. "random": uniform over all demos."""
+
+    def __init__(self, lengths, mode, rng, width=50):
+        self.rng, self.mode, self.n = rng, mode, len(lengths)
+        lengths = np.asarray(lengths)
+        bins = np.where(lengths < CURATED_STEPS, lengths // width, -1)  # -1: never drawn
+        self.bins = [np.flatnonzero(bins == b) for b in np.unique(bins[bins >= 0])]
+
+    def __call__(self, k):
+        if self.mode == "random":
+            return self.rng.integers(self.n, size=k)
+        picked = (self.bins[i] for i in self.rng.integers(len(self.bins), size=k))
+        return np.array([b[self.rng.integers(len(b))] for b in picked])
+
+
+# Where we depart from the paper: imitation also predicts whether the frame shows the target (the
+# grounding label). The paper's VLM knows a toilet before it sees a house; ours starts from nothing
+# and, without the label, learned "stop close to anything" instead of reading its goal.
+GROUND_W = 3.0
+
+
+def attach_features(policy, demos, delta):
+    """Each demonstration's frames encoded once by the frozen E (then dropped: imitation needs no
+    pixel again), and the kept-token masks a rollout would record for them."""
+    lengths = [len(d["frames"]) for d in demos]
+    feats = policy.encode(np.concatenate([d.pop("frames") for d in demos])).cpu().numpy()
+    for d, f in zip(demos, np.split(feats, np.cumsum(lengths)[:-1])):
+        d["feats"] = f
+    for d, m in zip(demos, prune_masks([d["feats"] for d in demos], delta)):
+        d["keep"] = m
+    return demos
+
+
+def il_loss(logits, targets, is_act):
+    """Eq. (10): negative log-likelihood of the demonstrated actions, only at action tokens."""
+    # L_IL = -sum_i sum_t log pi_theta(a_t^i | I^i, history): the mean over the batch's action
+    # tokens (the sum's scale would change the learning rate with the batch's length)
+    return F.cross_entropy(logits[is_act], targets[is_act])                     # Eq. (10)
+
+
+def grounding_loss(seen, demos):
+    """Our addition to Eq. (10): does each action token's frame show the target? (logits `seen`)"""
+    sees = np.concatenate([d["sees"] for d in demos])
+    sees = torch.as_tensor(sees, dtype=torch.float32, device=seen.device)
+    return F.binary_cross_entropy_with_logits(seen, sees)
+
+
+def apply_grads(policy, opt, loss):
+    """One optimiser step on `loss` (imitation's and PPO's): the gradients summed over the ranks
+    (each rank's loss is its share of the batch's), clipped to norm 1. Returns the norm before
+    clipping."""
+    opt.zero_grad()
+    loss.backward()
+    sync_grads(policy)
+    norm = torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
+    opt.step()
+    return norm
+
+
+def il_step(policy, opt, mine, batch_steps):
+    """One teacher-forced gradient step on this rank's demonstrations `mine`: one causal pass over
+    each whole episode (Eq. 10 plus the grounding label). Returns the loss and the batch's padded
+    token slots (B x its longest episode's tokens)."""
+    policy.train()
+    logits, is_act, seen = policy(mine)
+    targets = torch.zeros(is_act.shape, dtype=torch.long, device=policy.device)
+    actions = np.concatenate([d["actions"] for d in mine])
+    targets[is_act] = torch.as_tensor(actions, device=policy.device)
+    loss = il_loss(logits, targets, is_act) + GROUND_W * grounding_loss(seen[is_act], mine)
+    # this rank's share of the mean over the whole batch's `batch_steps` action tokens: the ranks'
+    # summed gradients are one process's
+    loss = loss * sum(len(d["actions"]) for d in mine) / batch_steps
+    apply_grads(policy, opt, loss)
+    return loss.item(), is_act.shape[0] * is_act.shape[1]
+
+
+# ---------------------------------------------------------------- the objective (Eq. 11)
+CLIP_LOW, CLIP_HIGH = 0.2, 0.28   # the asymmetric clip [1 - eps_l, 1 + eps_h] (appendix "RL")
+DUAL_CLIP = 3.0                   # A < 0: the loss is capped at 3 |A| (verl's c; the paper: none)
+KL_BETA = 1e-3                    # beta of the KL term
+COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
+ROLLOUT_BATCH = 16                # new trajectories per update
+BUFFER = 256                      # the baseline's pool of trajectories (Eq. 4's buffer B)
+PPO_BATCH = 4                     # trajectories per minibatch
+
+
+class StepTerms(NamedTuple):
+    """Per step, detached, for ClipCov and logs: A, log pi(a), clipped (1.0) or not, KL, entropy."""
+    adv: torch.Tensor
+    logp: torch.Tensor
+    clipped: torch.Tensor
+    kl: torch.Tensor
+    entropy: torch.Tensor
+
+
+def ppo_terms(logits, actions, logp_old, adv, ref_logp):
+    """The per-step terms of the HAPO objective (Eq. 11) over a batch's valid steps, as a loss: the
+    clipped policy-gradient term pg, the KL term, and the StepTerms. Where we depart from the
+    paper: its text writes pi_ref in rho; ours is PPO's ratio to pi_old, the policy that collected
+    the rollout, whose clip bounds one update's step (pi_ref enters the KL only)."""
+    logp_all = F.log_softmax(logits, -1)
+    logp = logp_all.gather(1, actions[:, None])[:, 0]
+    # rho_t = pi_theta(a_t | s_t) / pi_old(a_t | s_t), from log-probs (clamped: never inf)
+    ratio = torch.exp(torch.clamp(logp - logp_old, -20, 20))
+    # -min(rho A, clip(rho, 1 - eps_l, 1 + eps_h) A), the objective's term as a loss to minimise
+    l1 = -adv * ratio
+    l2 = -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)                   # Eq. (11)
+    pg = torch.maximum(l1, l2)
+    # not in Eq. (11), from the paper's appendix: the dual clip caps a negative advantage's loss
+    # at -3 A, so one action the old policy found unlikely cannot dominate the batch
+    pg = torch.where(adv < 0, torch.minimum(pg, -DUAL_CLIP * adv), pg)
+    # beta D_KL(pi_theta || pi_ref), exact over the four actions (no sampled estimate needed)
+    kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                         # Eq. (11)
+    p = logp_all.detach()
+    entropy = -(p.exp() * p).sum(-1)
+    return pg, kl, StepTerms(adv, logp.detach(), (l2 > l1).float(), kl.detach(), entropy)
+
+
+def clipcov(terms, gen=None, ratio=COV_RATIO):
+    """ClipCov (Cui et al. 2025), the paper's entropy mask: of a minibatch's unclipped steps whose
+    covariance (A - mean A)(log pi - mean log pi) lies in (lb, ub), max(1, ratio x all its steps)
+    (verl's clip_num) drawn at random get no policy gradient, so the entropy does not collapse.
+    Returns those steps (bool)."""
+    A, lp, was_clipped = terms.adv, terms.logp, terms.clipped > 0
+    chosen = torch.zeros_like(was_clipped)
+    if ratio > 0:
+        cov = (A - A.mean()) * (lp - lp.mean())
+        cand = torch.nonzero(~was_clipped & (cov > COV_LB) & (cov < COV_UB))[:, 0]
+        pick = torch.randperm(len(cand), generator=gen)[:max(1, int(ratio * len(A)))]
+        chosen[cand[pick]] = True
+    return chosen
+
+
+def ppo_loss(pg, kl, weight, masked):
+    """The HAPO objective (Eq. 11) as a loss, from ppo_terms' pg and kl; masked: the steps ClipCov
+    chose, which keep only their KL term."""
+    # J = E[1/B sum_i 1/|tau_i| sum_t (min(rho A, clip(rho) A) - beta KL)], negated: `weight`
+    # holds each step's 1 / (B |tau_i|), so the sum is the mean over each trajectory's steps, then
+    # over trajectories (a long trajectory counts once, not once per step)
+    return (weight * (pg * ~masked + KL_BETA * kl)).sum()                         # Eq. (11)
+
+
+def ppo_stats(terms, masked):
+    """The minibatch's mean KL and entropy, and the shares of clipped and of ClipCov's steps."""
+    return dict(kl=terms.kl.mean().item(), clip_frac=(terms.clipped > 0).float().mean().item(),
+                cov_frac=masked.float().mean().item(), entropy=terms.entropy.mean().item())
+
+
+def ppo_update(policy, ref, opt, trajs, A, order, gen):
+    """One pass over recorded trajectories with their advantages A, in minibatches of PPO_BATCH
+    taken in `order`, against the fixed reference policy `ref`. Each rank's loss is its part of
+    the minibatch's Eq. (11), ClipCov chooses among every rank's steps: the ranks' summed
+    gradients are one process's."""
+    dev = policy.device
+    stats = []
+
+    def all_steps(xs, dtype=torch.float32):  # per-trajectory arrays as one tensor of their steps
+        return torch.as_tensor(np.concatenate(xs), dtype=dtype, device=dev)
+    policy.train()
+    for mb in np.array_split(order, len(order) // PPO_BATCH):
+        mine = my_share(list(mb))
+        batch = [trajs[i] for i in mine]
+        logits, is_act, _ = policy(batch)
+        with torch.no_grad():
+            ref_logp = F.log_softmax(ref(batch)[0][is_act], -1)
+        actions = all_steps([b["actions"] for b in batch], torch.long)
+        logp_old = all_steps([b["logp"] for b in batch])
+        adv = all_steps([A[i] for i in mine])
+        # Eq. (11)'s 1 / (B |tau_i|) for every step of trajectory i, B the whole minibatch's size
+        weight = all_steps([np.full(len(b["actions"]), 1 / (len(mb) * len(b["actions"])))
+                            for b in batch])
+        pg, kl, terms = ppo_terms(logits[is_act], actions, logp_old, adv, ref_logp)
+        every, at = all_cat(torch.stack(terms, 1))  # every rank's steps; ours start at `at`
+        every = StepTerms(*every.unbind(1))
+        masked = clipcov(every, gen)
+        loss = ppo_loss(pg, kl, weight, masked[at:at + len(adv)])
+        norm = apply_grads(policy, opt, loss)
+        stats.append(dict(loss=sum_ranks(loss.item()), grad_norm=float(norm),
+                          **ppo_stats(every, masked)))
+    return stats
+
+
+# ---------------------------------------------------------------- the two stages (Sec. IV-C)
+def fresh_policy(cfg, device, encoder):
+    """The untrained policy of a run, on the frozen encoder: the "No Training" row."""
+    torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same policy
+    policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
+    policy.encoder.load_state_dict(encoder.state_dict())
+    return policy
+
+
+def stage_sft(cfg, device):
+    """Sec. IV-C's first stage: the frozen encoder (pretrained, or from its cache), then
+    length-balanced imitation (Eq. 10), evaluated on held-out houses before and after."""
+    t0 = time.time()
+    demos = make_demos(cfg)
+    encoder, pretrained = pretrain_encoder(cfg, device)
+    policy = fresh_policy(cfg, device, encoder)
+    broadcast_weights(policy)                          # every rank starts from rank 0's weights
+    start = digest(policy.state_dict())                # recorded: where training began
+    demos = attach_features(policy, demos, cfg.delta)
+    describe(policy, demos, cfg.delta)
+    ck_path = os.path.join(cfg.out, "sft.pt")
+    metrics = os.path.join(cfg.out, "sft.jsonl")
+    log_metrics(metrics, None, "w")  # a fresh file
+    untrained = scored(policy, os.path.join(cfg.out, "untrained"), cfg)
+    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.sft_steps)  # to 0
+    lengths = [len(d["actions"]) for d in demos]
+    sampler = LengthSampler(lengths, cfg.sampling, np.random.default_rng(cfg.seed))
+    progress = Progress(cfg.sft_steps, "sft", "steps")
+    losses = []
+    done = 0  # steps whose update the weights hold: what an interrupted checkpoint records
+    try:
+        for step in range(1, cfg.sft_steps + 1):
+            batch = [demos[i] for i in sampler(cfg.batch)]
+            mine = my_share(batch, [len(d["actions"]) for d in batch])  # this rank's trajectories
+            lr = sched.get_last_lr()[0]
+            loss, slots = il_step(policy, opt, mine, sum(len(d["actions"]) for d in batch))
+            done = step
+            sched.step()
+            losses.append(sum_ranks(loss))
+            log_metrics(metrics, dict(step=step, loss=losses[-1], tokens=int(sum_ranks(slots)),
+                                      lr=lr))
+            progress.update(step, loss=np.mean(losses[-20:]))
+    except KeyboardInterrupt:
+        save_interrupted(ck_path, policy, opt, cfg, "step", done, stage="sft", start=start)
+    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=done, start=start)
+    trained = scored(policy, ck_path[:-3], cfg)
+    check = instruction_check(policy, cfg, min(30, cfg.demos))
+    return report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics)
+
+
+def outcome_rewards(trajectory):
+    """The REINFORCE++ row's sparse reward: 1 at the last step of a success, 0 everywhere else."""
+    rewards = np.zeros(len(trajectory["actions"]))
+    rewards[-1] = float(trajectory["success"])
+    return rewards
+
+
+def training_episodes(rng, group_size):
+    """The episode seeds of one update: ROLLOUT_BATCH / group_size fresh training episodes (never a
+    held-out house). Where we depart from the paper: it dispatches distinct episodes; every row
+    here rolls each out group_size times (the trajectory kernel's group), so that all rows train
+    on the same kind of batch and only the kernel differs."""
+    ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // group_size)
+    return [int(s) for s in np.repeat(ep, group_size)]
+
+
+def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
+    """One HAPO update: ROLLOUT_BATCH new trajectories into the buffer, their advantages against
+    the whole buffer (Eq. 3, 4, 9, 11), a PPO pass over them (Eq. 11). Returns the trajectories,
+    their estimate (A, G, V), the PPO statistics and the rollout's seconds."""
+    t0 = time.time()
+    seeds = training_episodes(rng, cfg.group_size)
+    mine = my_share(list(range(ROLLOUT_BATCH)))      # this rank's rollouts; then every rank has all
+    keys = [(cfg.seed, u, i) for i in mine]
+    trajs = rollout(policy, [seeds[i] for i in mine], keys, RL_STEPS, cfg.delta,
+                    rows=ROLLOUT_BATCH, record=True)
+    trajs = gather_ranks(trajs)
+    seconds = time.time() - t0
+    for tr in trajs:
+        if cfg.reward == "sparse":
+            tr["rewards"] = outcome_rewards(tr)
+        buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
+    rewards, groups, dists = zip(*buffer)
+    # the REINFORCE++ row (--kernel constant --reward sparse) is REINFORCE++ exactly: one baseline,
+    # the mean return over the buffer's steps with the trajectory itself included (no
+    # leave-one-out), then the whitening, which cancels any constant baseline over the batch. Its
+    # returns take the run's gamma (the paper's 0.95; REINFORCE++'s libraries default to 1)
+    loo = not (cfg.kernel == "constant" and cfg.reward == "sparse")
+    est = hapo_advantages(rewards, groups, len(trajs), cfg.kernel, cfg.sigma, cfg.gamma, loo, dists)
+    stats = []
+    for _ in range(cfg.ppo_epochs):
+        stats += ppo_update(policy, ref, opt, trajs, est[0], rng.permutation(len(trajs)), gen)
+    return trajs, est, stats, seconds
+
+
+def stage_rl(cfg, device):
+    """Sec. IV-C's second stage: HAPO fine-tuning of the SFT checkpoint against its fixed copy (the
+    KL reference), evaluated on held-out houses before and after."""
+    torch.manual_seed(cfg.seed)  # nothing below draws from it: seeded so that any draw repeats
+    sft_path = os.path.join(cfg.out, "sft.pt")
+    policy, ck = load_checkpoint(sft_path, device, make_command(sft_path))
+    start_notes(sft_path, ck, cfg)
+    ref = copy.deepcopy(policy).eval().requires_grad_(False)                # pi_ref: the SFT policy
+    start = digest(policy.state_dict())                # recorded: where training began
+    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
+    name = run_name(cfg)
+    ck_path = os.path.join(cfg.out, name + ".pt")
+    metrics = os.path.join(cfg.out, name + ".jsonl")
+    log_metrics(metrics, None, "w")  # a fresh file
+    t0 = time.time()
+    before = scored(policy, os.path.join(cfg.out, "sft"), cfg)
+    rng = np.random.default_rng(cfg.seed + 1)         # alike on every rank
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    buffer = deque(maxlen=BUFFER)
+    meter = RLMeter(cfg)
+    evals = []
+    updates = cfg.episodes // ROLLOUT_BATCH
+    progress = Progress(updates, "rl", "updates")
+    done = 0  # updates the weights hold: what an interrupted checkpoint records
+    try:
+        for u in range(1, updates + 1):
+            t_u = time.time()
+            trajs, est, stats, t_rollout = rl_update(policy, ref, opt, cfg, buffer, u, rng, gen)
+            done = u
+            rec = meter.record(u, buffer, trajs, est, stats, time.time() - t_u, t_rollout)
+            log_metrics(metrics, rec)
+            progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"],
+                            ent=rec["entropy"])
+            if cfg.eval_every and u % cfg.eval_every == 0 and u < updates:
+                evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
+                log_metrics(metrics, dict(eval=evals[-1]))
+    except KeyboardInterrupt:
+        save_interrupted(ck_path, policy, opt, cfg, "update", done, stage="rl", start=start)
+    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=done, start=start)
+    after = scored(policy, ck_path[:-3], cfg)
+    return report_rl(cfg, before, after, meter, evals, done, t0, ck_path, metrics)
+
+# ========================================================================== appendix A: the world
+# Habitat's stand-in: the house, its physics, the occupancy grid and geodesic fields, the camera,
+# the episodes, the demonstrator and the encoder's pretraining on the camera's free labels.
+# ---------------------------------------------------------------- the house
 # Our house: a grid of square rooms, double walls (one per room, so each side shows its room's
 # colour), a 1 m doorway in the middle of a shared wall.
 ROOM_M, WALL_R, WALL_H, DOOR_M = 4.0, 0.05, 2.5, 1.0   # room side, wall radius and height, door
@@ -176,10 +1079,6 @@ GRID_SIZES = (3, 4, 5)          # rows and cols each drawn from these
 EXTRA_DOOR = 0.25               # chance of a door on an edge outside the spanning tree (loops)
 FAR_STARTS, FAR_QUANTILE = 0.5, 0.85  # half the episodes: the farthest category, from 85 %+ of
 #                                       its reach
-TRAIN_SEEDS, EVAL_SEEDS, CHECK_SEEDS = 1_000_000, 0, 500_000  # episode seeds: training from 10^6
-#                            up, evaluation from 0 up, the SFT instruction check from 500,000
-
-CATEGORIES = ("bed", "sofa", "tv_monitor", "plant", "chair", "toilet")  # the paper's six (HM3D)
 # colour, footprint along x wall-parallel and depth (m), height (m); the last five are distractors
 OBJECTS = {
     "bed": ((215, 40, 40), (1.4, 1.0), 0.6), "sofa": ((40, 70, 225), (1.4, 0.6), 0.9),
@@ -383,7 +1282,7 @@ class Grid:
     """Occupancy grid of the agent's centre (cells of CELL m, free if the agent's disc fits) and
     geodesic distance fields on it (8-connected Dijkstra as a vectorised wavefront). The field is
     exact along the 8 grid directions; elsewhere it overestimates, by at most 1 / cos(22.5 deg) in
-    the open and up to ~25 % on a steep approach to a doorway (0.25 m cells)."""
+    the open and more on a steep approach to a doorway."""
     NEIGH = [(dy, dx, math.hypot(dy, dx) * CELL)
              for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
 
@@ -528,7 +1427,7 @@ class Body:
         return max(deepest)
 
 
-# ============================================================================ camera
+# ---------------------------------------------------------------- the camera
 # 64 rays (one per column) keep the camera cheap; 4:3 as Habitat's 640 x 480, whose 63 deg
 # vertical view keeps low furniture in sight at stopping distance
 IMG_H, IMG_W = 48, 64
@@ -566,10 +1465,10 @@ def render(body, house):
     The last are the free labels of perception pretraining.
 
     One ray per column from the agent's centre, against its body's solids (pymunk's shapes as
-    House.rays writes them), all rays at once in numpy, twice as fast as a pymunk segment query
-    per column (the test file checks each column against those queries): the nearest wall of each
-    ray, and the nearest object if nearer, so an object shorter than the wall shows the wall above
-    it. Slice heights use the perpendicular distance (no fish-eye)."""
+    House.rays writes them), all rays at once in numpy (the tests check each column against
+    pymunk's own segment queries): the nearest wall of each ray, and the nearest object if nearer,
+    so an object shorter than the wall shows the wall above it.
+    Slice heights use the perpendicular distance (no fish-eye)."""
     x, y = body.pos
     lo, hi, corners, ends, jamb_of, paint = body.rays
     n = len(house.walls)
@@ -628,12 +1527,12 @@ def render(body, house):
     return img, seen, labels
 
 
-# ============================================================================ environment
+# ---------------------------------------------------------------- episodes, the demonstrator
 @lru_cache(maxsize=256)
 def episode(seed):
     """Everything static about an episode seed: the house, its grid, the target category, the goal
-    field, the start pose and the oracle horizon. Cached (~0.6 MB each): RL rolls out each episode
-    group_size times, and every evaluation rolls out the same 200 held-out episodes."""
+    field, the start pose and the oracle horizon. Cached: RL rolls out each episode group_size
+    times, and every evaluation rolls out the same 200 held-out episodes."""
     rng = np.random.default_rng(seed)
     house = make_house(rng)
     grid = Grid(house)
@@ -684,77 +1583,6 @@ def greedy_action(body, grid, fld, stop_within):
     return LEFT if (h - body.heading) % n <= n // 2 else RIGHT
 
 
-class NavEnv:
-    """ObjectNav in a pymunk house, gymnasium-style without gymnasium.
-
-    reset(seed) -> (obs, info); step(action) -> (obs, reward, terminated, truncated, info).
-    obs: {"rgb": (IMG_H, IMG_W, 3) uint8, "instruction": category index}. info: geodesic "distance"
-    to the goal, "success", "spl", "oracle_horizon", "steps". The episode terminates on STOP and is
-    truncated after max_steps. Reward (appendix): r_t = -(d_t - d_{t-1}) - 0.01, plus 2.5 * SPL on
-    the final step, SPL = S * l / max(p, l) with p the path walked and l the shortest path into the
-    success region: the start's geodesic distance minus 1 m (d is the geodesic to the object)."""
-
-    def __init__(self, max_steps=EVAL_STEPS):
-        self.max_steps, self.done = max_steps, True
-
-    def reset(self, seed):
-        self.house, self.grid, self.category, self.goal, start, self.oracle = episode(seed)
-        self.body = Body(self.house)
-        self.body.place(*start)
-        self.steps, self.path, self.done, self.success = 0, 0.0, False, False  # a new episode
-        self.d = float(self.grid.lookup(self.goal, self.body.pos)[0])
-        # the shortest path into the success region (Habitat: to a goal view point)
-        self.l = self.d - SUCCESS_M
-        return self._obs(), self._info()
-
-    def _obs(self):
-        rgb, self.seen, _ = render(self.body, self.house)
-        return {"rgb": rgb, "instruction": CATEGORIES.index(self.category)}
-
-    @property
-    def sees_target(self):
-        """Does the current frame show an object of the target category? (the grounding label)"""
-        return any(c == self.category for c, *_ in self.seen)
-
-    def _info(self):
-        spl = self.success * self.l / max(self.path, self.l)
-        return {"distance": self.d, "success": self.success, "spl": spl,
-                "oracle_horizon": self.oracle, "steps": self.steps}
-
-    def step(self, action):
-        if self.done:
-            raise RuntimeError("step() after the episode ended: call reset() first")
-        if not isinstance(action, (int, np.integer)) or not 0 <= action < len(ACTIONS):
-            raise ValueError(f"action must be an int in 0..3 {ACTIONS}, got {action!r}")
-        before = self.body.pos
-        self.body.act(int(action))
-        self.path += math.dist(before, self.body.pos)
-        d_prev = self.d
-        self.d = float(self.grid.lookup(self.goal, self.body.pos)[0])
-        if not math.isfinite(self.d):  # squeezed into a gap narrower than a grid cell: no free
-            self.d = d_prev            # cell around it, so hold the last distance (no progress)
-        self.steps += 1
-        terminated = action == STOP
-        truncated = not terminated and self.steps >= self.max_steps
-        self.success = bool(terminated and self.d <= SUCCESS_M)
-        reward = -(self.d - d_prev) - SLACK                 # the paper's appendix: dense shaping
-        self.done = terminated or truncated
-        info = self._info()
-        if self.done:
-            reward += SPL_BONUS * info["spl"]                                  # r_T += 2.5 SPL
-        return self._obs(), float(reward), terminated, truncated, info
-
-
-BINS = ("<50", "50-200", ">200")  # the paper's oracle-horizon bins
-
-
-def horizon_bin(h):
-    if h < 50:
-        return "<50"
-    return "50-200" if h <= 200 else ">200"
-
-
-# ============================================================================ demonstrator
 class Demonstrator:
     """A searching demonstrator, our stand-in for the paper's human demonstrations.
 
@@ -875,867 +1703,119 @@ def demonstrate(seed):
                 success=info["success"], spl=info["spl"], oracle=info["oracle_horizon"])
 
 
-# ============================================================================ vision encoder
-# The paper's policy starts from a pretrained VLM whose vision tower is frozen while the language
-# model learns to act. Ours gets the same: a small strip encoder E, pretrained on the camera's free
-# labels (appendix: pretrain_encoder), then frozen. Imitation and RL then spend their compute on
-# acting, not on learning to see, and a frame's features are computed once: for pruning (Eq. 6),
-# the policy and PPO.
-FEAT = 64                         # width of one visual feature x_t (per strip)
-
-
-class Encoder(nn.Module):
-    """E (Eq. 5): a frame (N, H, W, 3) uint8 -> P features (N, P, FEAT), one per column strip.
-    Each 4 x 4 pixel patch goes through one small shared layer (a colour detector), the strip's
-    patch features (12 rows x 4 for strips of 16 columns) are mixed into one vector, and a
-    LayerNorm without weights keeps every feature at one scale, so cosine similarities (pruning)
-    and the projector see comparable vectors."""
-
-    def __init__(self, strips=4):
-        super().__init__()
-        self.strips = strips
-        self.pix = nn.Linear(4 * 4 * 3, 32)
-        self.patch = nn.Linear(32 * (IMG_H // 4) * (IMG_W // strips // 4), FEAT)
-
-    def forward(self, frames):
-        N, P = frames.shape[0], self.strips
-        # pixel (row, col) = (4 i + a, (W / P) p + 4 j + b): split rows into (i, a) and columns
-        # into (p, j, b), then order (strip p, patch i, j, pixel a, b, rgb): one view, no copy
-        # until the permute, and each patch's 48 values become one row of the shared layer
-        pix = frames.view(N, IMG_H // 4, 4, P, IMG_W // P // 4, 4, 3)
-        pix = pix.permute(0, 3, 1, 4, 2, 5, 6)
-        pix = pix.flatten(4).float().div(255).sub(0.5)                    # (N, P, H/4, W/4P, 48)
-        x = self.patch(F.gelu(self.pix(pix)).flatten(2))
-        return F.layer_norm(x, (FEAT,))                                   # x_t = E(v_t), Eq. (5)
-
-
-# ============================================================================ model
-START = len(ACTIONS)              # the "previous action" token of the first step
-
-
-class Pruner:
-    """Online token pruning (Eq. 6) for a batch of episodes: a visual token is kept iff the maximum
-    cosine similarity of its frozen-encoder feature x_t to the cached features of the kept visual
-    tokens of earlier steps is below delta. Causal by construction; the first frame is always kept
-    whole; delta >= 1 keeps everything.
-
-    Where we depart from the paper: Eq. (6) compares x_t with the cached attention keys k_1..t-1;
-    we compare it with the kept frozen-encoder features. A key depends on the weights being
-    trained, a frozen feature does not, so a trajectory's mask is fixed once recorded and
-    imitation and PPO can replay it exactly, in SFT and RL alike."""
-
-    def __init__(self, rows, delta, max_steps, strips, device="cpu"):
-        self.delta = delta
-        self.P = strips
-        # room for every step's P tokens: a step writes all P at n.. and keeps the kept ones
-        self.hist = torch.zeros(rows, (max_steps + 1) * strips, FEAT, device=device)
-        self.n = torch.zeros(rows, dtype=torch.long, device=device)  # kept tokens held per row
-
-    def __call__(self, x, live):
-        """x: this step's frozen-encoder features (B, P, FEAT); live: rows still running."""
-        feats = F.normalize(x, dim=-1)
-        rows = x.shape[0]
-        if self.delta >= 1.0:
-            return live[:, None].expand(rows, self.P).clone()
-        N = int(self.n.max())
-        keep = torch.ones(rows, self.P, dtype=torch.bool, device=feats.device)
-        if N:
-            # m_t = 1(max_j cos(x_t, x_j) < delta) over the kept x_j of earlier steps (the paper:
-            # the raw product x_t . k with the cached keys; README, departures). Slots at
-            # or past a row's count hold stale features (an earlier episode of the row, or last
-            # step's dropped tokens): -2.0, below any cosine, takes them out of the max
-            sim = feats @ self.hist[:, :N].transpose(1, 2)                       # (B, P, N)
-            stale = torch.arange(N, device=feats.device) >= self.n[:, None, None]
-            sim.masked_fill_(stale, -2.0)
-            keep = sim.amax(-1) < self.delta                                      # Eq. (6)
-        keep &= live[:, None]
-        # write all P features at n.. with the kept ones first (a stable sort keeps their strip
-        # order) and advance n by the kept count only: the dropped tail is overwritten next step
-        order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)
-        idx = self.n[:, None] + torch.arange(self.P, device=feats.device)
-        each = torch.arange(rows, device=feats.device)[:, None]
-        self.hist[each, idx] = feats.gather(1, order[..., None].expand_as(feats))
-        self.n += keep.sum(1)
-        return keep
-
-
-def prune_masks(trajectories, delta, rows=32):
-    """The masks a rollout would record for each trajectory's features (T_i, P, FEAT), computed
-    `rows` trajectories at a time (similar lengths together: little padding), as the rollout
-    does."""
-    out = [None] * len(trajectories)
-    order = sorted(range(len(trajectories)), key=lambda i: len(trajectories[i]))
-    for idx in (order[s:s + rows] for s in range(0, len(order), rows)):
-        T = torch.tensor([len(trajectories[i]) for i in idx])
-        x = torch.zeros(len(idx), int(T.max()), *trajectories[idx[0]].shape[1:])
-        for r, i in enumerate(idx):
-            x[r, :T[r]] = torch.as_tensor(trajectories[i])
-        p = Pruner(len(idx), delta, x.shape[1], x.shape[2])
-        keep = torch.stack([p(x[:, t], t < T) for t in range(x.shape[1])], 1).numpy()
-        for r, i in enumerate(idx):
-            out[i] = keep[r, :T[r]]
-    return out
-
-
-class KVCache:
-    """Per-layer keys and values of a batch of conversations, pre-allocated, with one length per
-    row: a step appends only its own (kept) tokens and attends to everything before (Eq. 2). Keys
-    are stored after RoPE: each is rotated once by its own step's angle, and a score depends only
-    on the difference of the two angles, so later steps never rotate the history again."""
-
-    def __init__(self, layers, rows, capacity, heads, head_dim, device):
-        self.k = torch.zeros(layers, rows, capacity, heads, head_dim, device=device)
-        self.v = torch.zeros_like(self.k)
-        self.n = torch.zeros(rows, dtype=torch.long, device=device)
-
-
-def rope(x, pos):
-    """Rotary positions (RoPE) over the step index: pairs of channels of q and k turn by angles
-    proportional to t, so attention scores depend on how many steps apart two tokens are, and the
-    tokens of one step share one position (as Qwen2-VL's M-RoPE gives a frame one temporal index).
-    x: (B, S, heads, head_dim), pos: (B, S) step indices."""
-    hd = x.shape[-1]
-    angle = pos[..., None, None].float() / 100 ** (torch.arange(0, hd, 2, device=x.device) / hd)
-    x1, x2 = x[..., 0::2], x[..., 1::2]
-    c, s = angle.cos(), angle.sin()
-    return torch.stack([x1 * c - x2 * s, x1 * s + x2 * c], -1).flatten(-2)
-
-
-class Block(nn.Module):
-    """Pre-LayerNorm transformer block; with a cache, writes the new keys/values at idx first."""
-
-    def __init__(self, d, heads):
-        super().__init__()
-        self.heads = heads
-        self.ln1 = nn.LayerNorm(d)
-        self.ln2 = nn.LayerNorm(d)
-        self.qkv = nn.Linear(d, 3 * d)
-        self.proj = nn.Linear(d, d)
-        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
-
-    def forward(self, x, pos, mask, cache=None, layer=0, idx=None):
-        B, S, d = x.shape                                          # mask: (B, S, L), None = causal
-        q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.heads, d // self.heads).unbind(2)
-        q, k = rope(q, pos), rope(k, pos)                          # cached keys: stored rotated
-        if cache is not None:
-            rows = torch.arange(B, device=x.device)[:, None]
-            cache.k[layer][rows, idx] = k
-            cache.v[layer][rows, idx] = v
-            k = cache.k[layer][:, :mask.shape[-1]]
-            v = cache.v[layer][:, :mask.shape[-1]]
-        attn_mask = None if mask is None else mask[:, None]
-        y = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
-                                           attn_mask=attn_mask, is_causal=mask is None)
-        x = x + self.proj(y.transpose(1, 2).reshape(B, S, d))
-        return x + self.mlp(self.ln2(x))
-
-
-class Policy(nn.Module):
-    """A tiny decoder-only VLA. An episode is one conversation (Eq. 2): the instruction token, then
-    per step t the kept visual tokens f_t of frame v_t (Eq. 5-7) and the token e_{t-1} of the
-    previous action. A visual token is the frozen encoder's feature x_t of one strip through a
-    trainable projector, as a VLM projects its vision tower's output into the language model. The
-    action distribution (Eq. 8) is read at e_{t-1}, the step's last token, so it sees the current
-    frame. Where we depart from the paper: e_{t-1} also carries the goal, as a multi-turn prompt
-    restates it each turn (our small policy, trained from scratch, did not learn to read a goal
-    given once). Positions: every token has its step index (RoPE, in the attention) and its slot
-    (which strip, action or instruction), so removing pruned tokens never changes what the rest
-    mean."""
-
-    def __init__(self, d_model=64, layers=2, heads=2, strips=4):
-        super().__init__()
-        self.dims = dict(d_model=d_model, layers=layers, heads=heads, strips=strips)
-        self.P = strips
-        self.slot_act = strips           # slots: the strips 0..P-1, then e, then I
-        self.slot_instr = strips + 1
-        self.encoder = Encoder(strips).requires_grad_(False)             # E, pretrained and frozen
-        self.proj = nn.Sequential(nn.Linear(FEAT, d_model), nn.GELU(),
-                                  nn.Linear(d_model, d_model))           # as a VLM's merger
-        self.act = nn.Embedding(len(ACTIONS) + 1, d_model)             # D: previous action, START
-        self.instr = nn.Embedding(len(CATEGORIES), d_model)
-        self.slot = nn.Embedding(strips + 2, d_model)
-        self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
-        self.ln = nn.LayerNorm(d_model)
-        self.head = nn.Linear(d_model, len(ACTIONS) + 1)               # + "target in view"
-        # Slots start small (GPT's 0.02); the goal and previous action at unit scale: with a 0.02
-        # goal embedding the policy never learned to read it (p(STOP) was the same for any goal).
-        nn.init.normal_(self.slot.weight, std=0.02)
-
-    @property
-    def device(self):
-        return self.head.weight.device
-
-    def trainable(self):
-        return [p for p in self.parameters() if p.requires_grad]
-
-    @torch.no_grad()
-    def encode(self, frames, chunk=4096):
-        """x_t = E(v_t) (Eq. 5) for frames (N, H, W, 3) uint8, numpy or torch: (N, P, FEAT)."""
-        frames = torch.as_tensor(frames)
-        parts = [self.encoder(frames[i:i + chunk].to(self.device))
-                 for i in range(0, len(frames), chunk)]
-        return torch.cat(parts)
-
-    def tokens(self, feats, prev, t, keep, cat):
-        """Tokens of N steps (N, P + 2, d), their validity and step index: [instruction (valid at
-        t = 0 only), P visual tokens (valid where kept; only those are projected), previous
-        action]. Together with the cache of earlier steps, the state of Eq. (7):
-        s_t = {k_1..t-1, v_1..t-1, e_{t-1}, f_t}."""
-        N, s = feats.shape[0], self.slot.weight
-        vis = torch.zeros(N, self.P, s.shape[1], device=s.device)
-        # f_t = m_t x_t: only the kept visual tokens exist
-        vis[keep] = self.proj(feats[keep])                                   # Eq. (6)
-        instruction = self.instr(cat) + s[self.slot_instr]
-        # e_{t-1} = D(a_{t-1}), with the goal restated
-        e = self.act(prev) + self.instr(cat) + s[self.slot_act]             # Eq. (5)
-        x = torch.cat([instruction[:, None], vis + s[:self.P], e[:, None]], 1)       # Eq. (7)
-        valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
-        return x, valid, t[:, None].expand(valid.shape)
-
-    def trunk(self, x, pos, mask, cache=None, idx=None):
-        for i, blk in enumerate(self.blocks):
-            x = blk(x, pos, mask, cache, i, idx)
-        return self.head(self.ln(x))
-
-    def new_cache(self, rows, max_steps):
-        d, h = self.dims["d_model"], self.dims["heads"]
-        # a conversation holds at most 1 + max_steps (P + 1) tokens (the instruction, then per
-        # step P visual and one action token); every row writes the batch's widest step (up to
-        # P + 2 tokens, its own and then padding), so a full row needs P + 2 slots beyond
-        cap = 1 + max_steps * (self.P + 1) + self.P + 2
-        return KVCache(len(self.blocks), rows, cap, h, d // h, self.device)
-
-    @torch.no_grad()
-    def step(self, cache, feats, prev, t, keep, cat, live):
-        """One rollout step for a batch: feed only each row's new (kept) tokens, compacted to the
-        left, attend to the cache, return the action logits (B, 4) read at e_{t-1}: Eq. (2)'s
-        pi(. | I, v_1..t-1, a_1..t-1, v_t), the history read from the cache."""
-        x, valid, pos = self.tokens(feats, prev, t, keep, cat)
-        valid &= live[:, None]
-        k = valid.sum(1)
-        # each row's valid tokens first (stable: in order), cut to the widest row's count
-        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :int(k.max())]
-        x = x.gather(1, order[..., None].expand(-1, -1, x.shape[-1]))
-        pos = pos.gather(1, order)
-        idx = cache.n[:, None] + torch.arange(order.shape[1], device=x.device)  # where they go
-        # a token at slot idx attends to its row's slots 0..idx: the row's history (< n) and this
-        # step's tokens before it. Slots past that, stale from an earlier episode of the row or
-        # padding, are never read, and n advances by the valid count k only, so the next step
-        # overwrites this step's padding
-        mask = torch.arange(int(idx.max()) + 1, device=x.device) <= idx[:, :, None]
-        logits = self.trunk(x, pos, mask, cache, idx)
-        cache.n += k
-        return logits[torch.arange(len(k)), (k - 1).clamp(min=0), :len(ACTIONS)]
-
-    def forward(self, episodes, padded=None):
-        """One causal pass over whole recorded episodes (teacher forcing, PPO): their frozen-encoder
-        features "feats", computed once when the episode was recorded, each with its kept-token
-        mask. Returns per-token action logits (B, L, 4), the boolean mask (B, L) of the action
-        tokens (whose rows are the per-step action logits, in step order) and the grounding logit
-        (B, L): does the step's frame show the target? (imitation's auxiliary label).
-
-        Training never uses the KV cache: the recorded masks fix which tokens exist, so one causal
-        pass over each episode's valid tokens computes what the rollout's cached steps computed
-        (test_cached_rollout_logprobs_equal_the_one_pass_forward proves it)."""
-        dev = self.device
-        T = [len(e["actions"]) for e in episodes]
-
-        def all_steps(k):
-            return torch.as_tensor(np.concatenate([e[k] for e in episodes]), device=dev)
-        feats = all_steps("feats")
-        acts = all_steps("actions")
-        keep = all_steps("keep")
-        t = torch.as_tensor(np.concatenate([np.arange(n) for n in T]), device=dev)
-        prev = acts.roll(1)                                                    # a_{t-1}; START at 0
-        prev[t == 0] = START
-        cat = torch.as_tensor(np.repeat([e["cat"] for e in episodes], T), device=dev)
-        x, valid, pos = self.tokens(feats, prev, t, keep, cat)
-        is_act = torch.zeros_like(valid)
-        is_act[:, -1] = True
-        seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens
-                zip(*(z.split(T) for z in (x, pos, is_act, valid)))]
-        L = max(len(x_) for x_, _, _ in seqs)
-
-        def pad(z):  # to L rows, at the end
-            return F.pad(z, (0, 0) * (z.dim() - 1) + (0, L - len(z)))
-        if padded is None:  # one padded pass keeps a GPU busy
-            padded = dev.type == "cuda"
-        if padded:
-            x_ = torch.stack([pad(s[0]) for s in seqs])
-            p_ = torch.stack([pad(s[1]) for s in seqs])
-            logits = self.trunk(x_, p_, None)  # padding at the end: causal attention never reads it
-        else:  # on a CPU one causal pass per episode: attention costs sum L_i^2, not B max L_i^2
-            logits = torch.stack([pad(self.trunk(x_[None], p_[None], None)[0])
-                                  for x_, p_, _ in seqs])
-        is_act = torch.stack([pad(a_) for _, _, a_ in seqs])
-        return logits[..., :len(ACTIONS)], is_act, logits[..., -1]
-
-
-# ============================================================================ rollout
-@torch.no_grad()
-def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=None):
-    """Batched multi-turn rollout: up to `rows` episodes step together, one forward per step for all
-    of them; a finished row takes the next seed. Each frame is encoded once by the frozen E, for
-    pruning and for the policy. Actions are sampled from the policy, each episode with its own
-    generator seeded by its key, so what an episode does never depends on the rows or the rank it
-    ran beside. Returns one dict per seed: actions, log-probs, rewards, success, SPL, ...; with
-    record, also the features and kept-token masks that make PPO's one-pass recomputation exact
-    without re-encoding a pixel."""
-    policy.eval()
-    dev = policy.device
-    B = min(rows, len(seeds))
-    envs = [NavEnv(max_steps) for _ in range(B)]
-    cur = [None] * B                 # each row's episode in progress (None: the row is idle)
-    out = [None] * len(seeds)
-    todo = deque(enumerate(zip(seeds, keys)))
-    cache = policy.new_cache(B, max_steps)
-    pruner = Pruner(B, delta, max_steps, policy.P, dev)
-    frames = np.zeros((B, IMG_H, IMG_W, 3), np.uint8)
-    prev, t, cat = (torch.zeros(B, dtype=torch.long, device=dev) for _ in range(3))
-    progress = Progress(len(seeds), label, "episodes", per_rank=True) if label else None
-
-    def start(r):
-        cur[r] = None
-        if todo:
-            i, (s, key) = todo.popleft()
-            obs, info = envs[r].reset(s)
-            # row r starts afresh: an empty cache and pruning history, step 0, its goal
-            cache.n[r], pruner.n[r], t[r], prev[r], cat[r] = 0, 0, 0, START, obs["instruction"]
-            frames[r] = obs["rgb"]
-            cur[r] = dict(index=i, seed=s, rng=np.random.default_rng(key), cat=obs["instruction"],
-                          oracle=info["oracle_horizon"], feats=[], keep=[], actions=[], logp=[],
-                          rewards=[], dist=[info["distance"]])
-    for r in range(B):
-        start(r)
-    done = 0
-    while any(c is not None for c in cur):
-        live = torch.tensor([c is not None for c in cur], device=dev)
-        x = policy.encode(frames)                                                    # Eq. (5)
-        keep = pruner(x, live)                                                       # Eq. (6)
-        logits = policy.step(cache, x, prev, t, keep, cat, live)                    # Eq. (2)
-        logp = F.log_softmax(logits.float(), -1).cpu()
-        if record:  # to the host once per step, not once per row
-            x = x.cpu().numpy()
-            keep = keep.cpu().numpy()
-        p = logp.exp().numpy()
-        u = np.array([c["rng"].random() if c else 0.0 for c in cur])
-        # a_t ~ pi_theta(. | s_t) by the inverse CDF: the first action whose cumulative
-        # probability exceeds u ~ U(0, 1) drawn from the episode's own generator (u scaled by
-        # the row's total, as float probabilities need not sum to exactly 1)
-        a = (np.cumsum(p, 1) < u[:, None] * p.sum(1, keepdims=True)).sum(1)  # Eq. (1), (8)
-        for r, c in enumerate(cur):
-            if c is None:
-                continue
-            if record:
-                c["feats"].append(x[r])
-                c["keep"].append(keep[r])
-            obs, rew, term, trunc, info = envs[r].step(int(a[r]))
-            c["actions"].append(int(a[r]))
-            c["logp"].append(float(logp[r, a[r]]))
-            c["rewards"].append(rew)
-            c["dist"].append(info["distance"])
-            if term or trunc:
-                c.update(success=info["success"], spl=info["spl"], steps=info["steps"])
-                del c["rng"]
-                out[c.pop("index")] = {k: np.array(v) if isinstance(v, list) else v
-                                       for k, v in c.items()}
-                done += 1
-                start(r)
-                if progress:
-                    sr = 100 * np.mean([o["success"] for o in out if o is not None])
-                    progress.update(done, SR=sr)
-            else:
-                frames[r] = obs["rgb"]
-                prev[r] = int(a[r])
-                t[r] = t[r] + 1
-    return out
-
-
-def summarize(episodes):
-    """SR and SPL (percent), overall and per oracle-horizon bin, as the paper's multi-turn table."""
-    def m(eps):
-        n = len(eps)
-        sr = 100 * float(np.mean([e["success"] for e in eps])) if n else 0.0
-        spl = 100 * float(np.mean([e["spl"] for e in eps])) if n else 0.0
-        return dict(sr=sr, spl=spl, episodes=n)
-    out = m(episodes)
-    out["bins"] = {b: m([e for e in episodes if horizon_bin(e["oracle"]) == b]) for b in BINS}
-    return out
-
-
-def held_out(policy, cfg, label):
-    """The held-out episodes, each rank rolling out its share (sampling keyed by the run seed and
-    the episode seed: the same episodes for any number of ranks), all of them on every rank."""
-    seeds = my_share(list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)))
-    keys = [(cfg.seed, s) for s in seeds]
-    episodes = rollout(policy, seeds, keys, EVAL_STEPS, cfg.delta, rows=32, label=f"eval {label}")
-    return gather_ranks(episodes)
-
-
-def evaluate(policy, cfg, label):
-    """The held-out table."""
-    return summarize(held_out(policy, cfg, label))
-
-
-# ============================================================================ imitation
-DEMO_ARRAYS = ("frames", "actions", "sees")  # per-step arrays of a demonstration, as cached
-
-
-def make_demos(cfg):
-    """Demonstrations on training houses, generated once (each rank its share) and cached in the
-    run folder under a key of everything they depend on (demos_key)."""
-    seeds = [TRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(cfg.demos)]
-
-    def make():  # rank 0 receives them all (it writes the cache), the others None
-        rate = {"success": lambda ds: 100 * np.mean([d["success"] for d in ds])}
-        return shared(demonstrate, seeds, "demos", "demos", everywhere=False, **rate)
-    return cached_demos(os.path.join(cfg.out, f"demos-{demos_key(cfg)}.npz"), make)
-
-
-CURATED_STEPS = 400  # "uniform" draws lengths 0-400 of the demonstrations (truncated at 500)
-
-
-class LengthSampler:
-    """Which demonstrations go into a batch. "uniform" (appendix, SFT data curation): pick a length
-    bin of 50 steps below CURATED_STEPS uniformly, then a demo inside it, so long searches weigh
-    as much as short ones and the policy does not learn to stop at the typical length. Longer
-    demonstrations (2 % of the default 1,000, a third of them failures that ran the 500-step
-    budget) are never drawn: as 3 more bins they were 27 % of the draws and 47 % of the imitated
-    actions, and SFT reached 47 % instead of 58 % (README). "random": uniform over all demos."""
-
-    def __init__(self, lengths, mode, rng, width=50):
-        self.rng, self.mode, self.n = rng, mode, len(lengths)
-        lengths = np.asarray(lengths)
-        bins = np.where(lengths < CURATED_STEPS, lengths // width, -1)  # -1: never drawn
-        self.bins = [np.flatnonzero(bins == b) for b in np.unique(bins[bins >= 0])]
-
-    def __call__(self, k):
-        if self.mode == "random":
-            return self.rng.integers(self.n, size=k)
-        picked = (self.bins[i] for i in self.rng.integers(len(self.bins), size=k))
-        return np.array([b[self.rng.integers(len(b))] for b in picked])
-
-
-# Where we depart from the paper: imitation also predicts, at each action token, whether the frame
-# shows the target (the grounding label). The paper's VLM knows what a toilet looks like before it
-# sees a house; our policy starts from nothing, and without this label it learned "stop close to
-# anything" instead of reading its goal.
-GROUND_W = 3.0
-
-
-def attach_features(policy, demos, delta):
-    """Each demonstration's frames encoded once by the frozen E (then dropped: imitation never
-    needs a pixel again) and the kept-token masks a rollout would record for them."""
-    lengths = [len(d["frames"]) for d in demos]
-    feats = policy.encode(np.concatenate([d.pop("frames") for d in demos])).cpu().numpy()
-    for d, f in zip(demos, np.split(feats, np.cumsum(lengths)[:-1])):
-        d["feats"] = f
-    for d, m in zip(demos, prune_masks([d["feats"] for d in demos], delta)):
-        d["keep"] = m
-    return demos
-
-
-def il_loss(logits, targets, is_act):
-    """Eq. (10): negative log-likelihood of the demonstrated actions, only at action tokens."""
-    # L_IL = -sum_i sum_t log pi_theta(a_t^i | I^i, history): the mean over the batch's action
-    # tokens (the sum's scale would change the learning rate with the batch's length)
-    return F.cross_entropy(logits[is_act], targets[is_act])                     # Eq. (10)
-
-
-def apply_grads(policy, opt, loss):
-    """One optimiser step on `loss` (imitation's and PPO's): the gradients summed over the ranks
-    (each rank's loss is its share of the batch's), clipped to norm 1. Returns the norm before
-    clipping."""
-    opt.zero_grad()
-    loss.backward()
-    sync_grads(policy)
-    norm = torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
-    opt.step()
-    return norm
-
-
-def il_step(policy, opt, mine, batch_steps):
-    """One teacher-forced gradient step on this rank's demonstrations `mine`: one causal pass over
-    each whole episode (Eq. 10 plus the grounding label). The loss is this rank's share of the
-    mean over the batch's `batch_steps` action tokens, so the ranks' summed gradients are one
-    process's. Returns the loss and the batch's padded token slots (B x its longest episode's
-    tokens)."""
-    policy.train()
-    device = policy.device
-    logits, is_act, seen = policy(mine)
-    targets = torch.zeros(is_act.shape, dtype=torch.long, device=device)
-    actions = np.concatenate([d["actions"] for d in mine])
-    targets[is_act] = torch.as_tensor(actions, device=device)
-    sees = np.concatenate([d["sees"] for d in mine])
-    sees = torch.as_tensor(sees, dtype=torch.float32, device=device)
-    grounding = F.binary_cross_entropy_with_logits(seen[is_act], sees)
-    loss = il_loss(logits, targets, is_act) + GROUND_W * grounding
-    loss = loss * sum(len(d["actions"]) for d in mine) / batch_steps  # its share of the mean
-    apply_grads(policy, opt, loss)
-    return loss.item(), is_act.shape[0] * is_act.shape[1]
-
-
-# ============================================================================ HAPO
-def discounted_returns(r, gamma):
-    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 3), by the recursion G_t = r_t + gamma G_{t+1}."""
-    G = np.zeros(len(r))
-    acc = 0.0
-    for t in range(len(r) - 1, -1, -1):
-        acc = r[t] + gamma * acc                                                  # Eq. (3)
-        G[t] = acc
-    return G
-
-
-def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma=0.95, loo=True,
-                    outcome=False, norm="batch", dists=None):
-    """Horizon-adaptive advantages (Eq. 3, 4, 9, 11) for the last n_new trajectories of a buffer.
-
-    The baseline V(s_t^i) is a kernel regression of returns over the buffer (Eq. 4): the feature f
-    of a step is a discrete bin (for the Gaussian kernels, Eq. 9, its time step t, `timestep`, or
-    the steps still to walk, round(d_t / STEP_M) from the geodesic distances `dists`, `distance`;
-    its episode for the `trajectory` kernel, GRPO's group; one bin for `constant`, sigma = inf).
-    Regression samples are every step (G_t', f(s_t')) or, with outcome=True, one per trajectory
-    (G_0, f(s_0)). Where no other sample carries weight (a lone trajectory, an unmatched group,
-    a kernel weight that underflows) V = 0: the plain return, as verl's RLOO does for a group of
-    one.
-
-    Normalisation of A = G - V over the n_new trajectories: "batch" whitens over every step (Eq.
-    11, REINFORCE++, verl's unbiased variance, eps 1e-8); "group" standardises per episode group
-    with each trajectory counted once (GRPO: unbiased std, eps 1e-6); "none". One difference from
-    verl: without leave-one-out a lone trajectory is its own group's baseline, so its advantage is
-    0 (no comparison, no signal), where verl's GRPO passes the raw score (mean 0, std 1).
-    Special cases, proved in the tests: constant + no leave-one-out + batch = REINFORCE++;
-    trajectory + outcome + no leave-one-out + group = GRPO; trajectory + outcome + leave-one-out +
-    none = RLOO.
-    Returns (advantages, returns G, baselines V) for the new trajectories, one array each."""
-    G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]         # Eq. (3)
-    lens = np.array([len(g) for g in G])
-    if kernel == "distance" and dists is None:
-        raise ValueError("the distance kernel needs each trajectory's geodesic distances (dists)")
-    if kernel in GAUSSIAN:
-        if kernel == "timestep":
-            feat = [np.arange(n) for n in lens]
-        else:
-            feat = [np.round(np.asarray(d, float)[:n] / STEP_M).astype(int)
-                    for d, n in zip(dists, lens)]
-        b = np.arange(max(f.max() for f in feat) + 1)
-        # K(f, f') = exp(-|f - f'|^2 / (2 sigma^2)), tabulated once over the integer bins
-        K = np.exp(-(b[:, None] - b[None]) ** 2 / (2 * sigma ** 2))                 # Eq. (9)
-    elif kernel == "trajectory":
-        _, gid = np.unique(np.asarray(groups), return_inverse=True)
-        K = np.eye(gid.max() + 1)
-        feat = [np.full(n, g) for n, g in zip(lens, gid)]
-    elif kernel == "constant":
-        K = np.ones((1, 1))
-        feat = [np.zeros(n, int) for n in lens]
-    else:
-        raise ValueError(f"unknown kernel {kernel!r}")
-    xs = [f[:1] for f in feat] if outcome else feat                            # sample features
-    ys = [g[:1] for g in G] if outcome else G                                  # sample targets
-    # V(s_t^i) = sum_{j != i} sum_t' K(f(s_t^i), f(s_t'^j)) G_t'^j / sum_{j != i} sum_t' K(...).
-    # K depends on the samples only through their bin, so the double sum over (j, t') collapses
-    # into per-bin totals S[b] = sum of G in bin b and counts N[b]: numerator K[f] @ S and
-    # denominator K[f] @ N. Cost (steps) x (bins), no loop over pairs
-    S = np.bincount(np.concatenate(xs), np.concatenate(ys), minlength=len(K))
-    N = np.bincount(np.concatenate(xs), minlength=len(K))
-    A = []
-    V = []
-    for i in range(len(G) - n_new, len(G)):
-        S_o, N_o = S, N
-        if loo:  # j != i: the others' totals, trajectory i's own samples taken out bin by bin
-            N_o = N - np.bincount(xs[i], minlength=len(K))                # exact: counts
-            S_o = np.where(N_o > 0, S - np.bincount(xs[i], ys[i], minlength=len(K)), 0.0)
-        Kq = K[feat[i]]                                                               # (T_i, bins)
-        num, den = Kq @ S_o, Kq @ N_o
-        # far from every other sample den is tiny but accurate (a sum of positive weights over
-        # exact counts: nothing cancels); 0 only if no other sample exists or its weight underflows
-        v = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)                # Eq. (4)
-        V.append(v)
-        # A_t^i = G_t^i - V(s_t^i)
-        A.append(G[i] - v)                                                            # Eq. (3)
-    if norm == "batch":
-        # A_norm = (A - mean(A | B)) / std(A | B), over every step of the new trajectories
-        flat = np.concatenate(A)
-        var = flat.var(ddof=1) if len(flat) > 1 else 0.0
-        # eps inside the root, as verl: the paper's "/ std + eps" would not guard the division
-        A = [(a - flat.mean()) / np.sqrt(var + 1e-8) for a in A]                      # Eq. (11)
-    elif norm == "group":
-        g_new = np.asarray(groups)[len(G) - n_new:]
-        for g in np.unique(g_new):
-            mine = np.flatnonzero(g_new == g)
-            if len(mine) < 2:
-                continue
-            # each trajectory once: its steps weigh 1 / |tau_i|
-            w = np.concatenate([np.full(len(A[i]), 1 / len(A[i])) for i in mine])
-            a = np.concatenate([A[i] for i in mine])
-            mean = (w * a).sum() / len(mine)
-            std = np.sqrt((w * (a - mean) ** 2).sum() / (len(mine) - 1))
-            for i in mine:
-                A[i] = (A[i] - mean) / (std + 1e-6)
-    elif norm != "none":
-        raise ValueError(f"unknown normalisation {norm!r}")
-    return A, G[len(G) - n_new:], V
-
-
-def estimator(cfg):
-    """hapo_advantages' settings for a run. HAPO: the leave-one-out kernel regression of Eq. (4)
-    over every step, whitened over the batch (Eq. 11). The REINFORCE++ row (--kernel constant
-    --reward sparse) is REINFORCE++ exactly: one baseline, the mean return over the buffer's steps
-    with the trajectory itself included (no leave-one-out), then the same whitening, which cancels
-    any baseline constant over the batch: REINFORCE++'s whitened returns
-    (test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus proves the special case).
-    Its returns take the run's gamma (0.95, the paper's; REINFORCE++'s libraries default to 1):
-    0.95^300 ~ 2e-7, so the first steps of a long success see almost none of its one reward."""
-    reinforce_pp = cfg.kernel == "constant" and cfg.reward == "sparse"
-    return dict(kernel=cfg.kernel, sigma=cfg.sigma, gamma=cfg.gamma, loo=not reinforce_pp,
-                outcome=False, norm="batch")
-
-
-# ============================================================================ PPO
-CLIP_LOW, CLIP_HIGH = 0.2, 0.28   # the asymmetric clip [1 - eps_l, 1 + eps_h] (appendix "RL")
-DUAL_CLIP = 3.0                   # for A < 0 the loss is capped at 3 |A| (verl's c; the paper
-                                  # names none)
-KL_BETA = 1e-3                    # beta of the KL term
-COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
-ROLLOUT_BATCH = 16                # new trajectories per update
-BUFFER = 256                      # the baseline's pool of trajectories (Eq. 4's buffer B)
-PPO_BATCH = 4                     # trajectories per minibatch
-
-
-def ppo_terms(logits, actions, logp_old, adv, ref_logp):
-    """The per-step terms of the HAPO objective (Eq. 11) over the valid steps of a batch, as a
-    loss: the clipped policy-gradient term pg, the KL term, and (detached, one row a step) what
-    ClipCov and the logs read: A, log pi_theta(a), clipped (1) or not, KL, entropy.
-
-    rho = pi_theta / pi_old (the policy that collected the rollout; the reference only enters the
-    KL). Where we depart from the paper: its text writes pi_ref in rho; the ratio to the rollout's
-    policy is PPO's, whose clip bounds one update's step. Asymmetric clip [1 - 0.2, 1 + 0.28];
-    dual clip; full KL(pi_theta || pi_ref) over the four actions. Pure: the caller gathers what
-    ClipCov needs across ranks."""
-    logp_all = F.log_softmax(logits, -1)
-    logp = logp_all.gather(1, actions[:, None])[:, 0]
-    # rho_t = pi_theta(a_t | s_t) / pi_old(a_t | s_t), from log-probs (clamped: never inf)
-    ratio = torch.exp(torch.clamp(logp - logp_old, -20, 20))
-    # -min(rho A, clip(rho, 1 - eps_l, 1 + eps_h) A), the objective's term as a loss to minimise
-    l1 = -adv * ratio
-    l2 = -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)                   # Eq. (11)
-    pg = torch.maximum(l1, l2)
-    # not in Eq. (11), from the paper's appendix: the dual clip caps a negative advantage's loss
-    # at -3 A, so one action the old policy found unlikely cannot dominate the batch
-    pg = torch.where(adv < 0, torch.minimum(pg, -DUAL_CLIP * adv), pg)
-    # beta D_KL(pi_theta || pi_ref), exact over the four actions (no sampled estimate needed)
-    kl = (logp_all.exp() * (logp_all - ref_logp)).sum(-1)                         # Eq. (11)
-    p = logp_all.detach()
-    entropy = -(p.exp() * p).sum(-1)
-    terms = torch.stack([adv, logp.detach(), (l2 > l1).float(), kl.detach(), entropy], 1)
-    return pg, kl, terms
-
-
-def clipcov(terms, gen=None, ratio=COV_RATIO):
-    """ClipCov (Cui et al. 2025) on ppo_terms' rows of a whole minibatch: the candidates are the
-    steps whose ratio is not clipped and whose covariance (A - mean A)(log pi - mean log pi) lies
-    in (lb, ub); max(1, ratio x all the minibatch's steps) of them (verl's clip_num: at 2e-4,
-    one), drawn at random, get no policy gradient (it keeps the policy's entropy from
-    collapsing). Returns those steps (bool, one per row)."""
-    A, lp, was_clipped = terms[:, 0], terms[:, 1], terms[:, 2] > 0
-    chosen = torch.zeros_like(was_clipped)
-    if ratio > 0:
-        cov = (A - A.mean()) * (lp - lp.mean())
-        cand = torch.nonzero(~was_clipped & (cov > COV_LB) & (cov < COV_UB))[:, 0]
-        pick = torch.randperm(len(cand), generator=gen)[:max(1, int(ratio * len(A)))]
-        chosen[cand[pick]] = True
-    return chosen
-
-
-def ppo_loss(pg, kl, weight, frozen):
-    """The HAPO objective (Eq. 11) as a loss, from ppo_terms' pg and kl; frozen: the steps ClipCov
-    chose, which keep only their KL term."""
-    # J = E[1/B sum_i 1/|tau_i| sum_t (min(rho A, clip(rho) A) - beta KL)], negated: `weight`
-    # holds each step's 1 / (B |tau_i|), so the sum is the mean over each trajectory's steps, then
-    # over trajectories (a long trajectory counts once, not once per step)
-    return (weight * (pg * ~frozen + KL_BETA * kl)).sum()                         # Eq. (11)
-
-
-def ppo_stats(terms, frozen):
-    """The minibatch's mean KL and entropy, and the shares of clipped and of ClipCov's steps."""
-    return dict(kl=terms[:, 3].mean().item(), clip_frac=(terms[:, 2] > 0).float().mean().item(),
-                cov_frac=frozen.float().mean().item(), entropy=terms[:, 4].mean().item())
-
-
-def ppo_update(policy, ref, opt, trajs, A, order, gen):
-    """One pass over recorded trajectories with their advantages A, in minibatches of PPO_BATCH
-    taken in `order`. Each rank takes its share of a minibatch; its loss is its part of Eq. (11)'s
-    sum (weights 1 / (B |tau_i|) over the whole minibatch), and ClipCov chooses among every
-    rank's steps, so the summed gradients are one process's."""
-    dev = policy.device
-    stats = []
-
-    def all_steps(xs, dtype=torch.float32):  # per-trajectory arrays as one tensor of their steps
-        return torch.as_tensor(np.concatenate(xs), dtype=dtype, device=dev)
-    policy.train()
-    for mb in np.array_split(order, len(order) // PPO_BATCH):
-        mine = my_share(list(mb))
-        batch = [trajs[i] for i in mine]
-        logits, is_act, _ = policy(batch)
-        with torch.no_grad():
-            ref_logp = F.log_softmax(ref(batch)[0][is_act], -1)
-        actions = all_steps([b["actions"] for b in batch], torch.long)
-        logp_old = all_steps([b["logp"] for b in batch])
-        adv = all_steps([A[i] for i in mine])
-        # Eq. (11)'s 1 / (B |tau_i|) for every step of trajectory i, B the whole minibatch's size
-        weight = all_steps([np.full(len(b["actions"]), 1 / (len(mb) * len(b["actions"])))
-                            for b in batch])
-        pg, kl, terms = ppo_terms(logits[is_act], actions, logp_old, adv, ref_logp)
-        every, at = all_cat(terms)        # every rank's steps, in rank order; ours start at `at`
-        frozen = clipcov(every, gen)
-        loss = ppo_loss(pg, kl, weight, frozen[at:at + len(adv)])
-        norm = apply_grads(policy, opt, loss)
-        stats.append(dict(loss=sum_ranks(loss.item()), grad_norm=float(norm),
-                          **ppo_stats(every, frozen)))
-    return stats
-
-
-# ============================================================================ training
-def fresh_policy(cfg, device, encoder):
-    """The untrained policy of a run, on the frozen encoder: the "No Training" row."""
-    torch.manual_seed(cfg.seed)  # after pretraining, which a cache may skip: the same policy
-    policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
-    policy.encoder.load_state_dict(encoder.state_dict())
-    return policy
-
-
-def stage_sft(cfg, device):
-    """Section IV-C's first stage: the frozen encoder (pretrained, or from its cache), then
-    length-balanced imitation of the demonstrations (Eq. 10), evaluated before and after on
-    held-out houses."""
+# ---------------------------------------------------------------- perception pretraining
+# Our stand-in for the pretrained vision tower the paper's VLM brings: E learns from labels the
+# raycaster gives for free (what each strip's columns hit, and how far).
+LABELS = len(OBJECTS) + 1 + len(ROOM_TYPES) + 2   # per strip: what (objects, none; wall), how far
+WHAT = slice(0, len(OBJECTS) + 1)                 # ... laid out: no object, then each category,
+WALL = slice(WHAT.stop, WHAT.stop + len(ROOM_TYPES))  # each room type's wall, the two log depths
+DEPTH = slice(WALL.stop, LABELS)
+PRETRAIN_SEEDS = 3_000_000     # training houses from here; one more in ten scores E
+VIEWS_PER_HOUSE = 100
+
+
+def strip_labels(cols, strips):
+    """Per strip, from render's columns (N, IMG_W, 4): the share of its columns whose ray hits each
+    object category or none, the share hitting each room type's wall, the mean log depth of the
+    wall, and of the object where one shows (0 where none). (N, P, LABELS) float32."""
+    N = len(cols)
+    obj = cols[..., 0].astype(int)
+    room = cols[..., 1].astype(int)
+
+    def per_strip(x, P=strips):
+        return x.reshape(N, P, IMG_W // P, *x.shape[2:])
+    what = per_strip(np.eye(len(OBJECTS) + 1)[obj + 1]).mean(2)        # column 0: no object
+    wall = per_strip(np.eye(len(ROOM_TYPES))[room]).mean(2)
+    shows = per_strip(obj >= 0)
+    log_obj = per_strip(np.log(np.where(obj >= 0, cols[..., 2], 1.0)))
+    obj_depth = log_obj.sum(2) / np.maximum(shows.sum(2), 1)
+    wall_depth = per_strip(np.log(cols[..., 3])).mean(2)
+    labels = [what, wall, wall_depth[..., None], obj_depth[..., None]]
+    return np.concatenate(labels, -1).astype(np.float32)
+
+
+def random_views(seed, strips):
+    """VIEWS_PER_HOUSE views of training house `seed` from random free poses (at the agent's
+    headings): their frames (n, H, W, 3) and the labels of their `strips` strips. Perception
+    pretraining's data."""
+    rng = np.random.default_rng(seed)
+    house = make_house(rng)
+    free = np.argwhere(Grid(house).free)
+    body = Body(house)
+    frames = []
+    cols = []
+    for iy, ix in free[rng.integers(len(free), size=VIEWS_PER_HOUSE)]:
+        x, y = (ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL
+        body.place(x, y, int(rng.integers(360 // TURN_DEG)))
+        img, _, c = render(body, house)
+        frames.append(img)
+        cols.append(c)
+    return np.stack(frames), strip_labels(np.stack(cols), strips)
+
+
+def encoder_loss(pred, y):
+    """Soft cross-entropy on what the strip shows (objects, walls), squared error on the depths."""
+    def ce(p, q):
+        return -(q * F.log_softmax(p, -1)).sum(-1).mean()
+    return (ce(pred[..., WHAT], y[..., WHAT]) + ce(pred[..., WALL], y[..., WALL])
+            + F.mse_loss(pred[..., DEPTH], y[..., DEPTH]))
+
+
+def pretrain_encoder(cfg, device):
+    """Perception pretraining, cached in the run folder under a key of what it depends on. Returns
+    the frozen encoder and its report: held-out accuracy of the strip's main object category (on
+    strips showing one), of its wall's room type, and the seconds spent."""
+    torch.manual_seed(cfg.seed)
+    path = os.path.join(cfg.out, f"encoder-{encoder_key(cfg)}.pt")
+    encoder = Encoder(cfg.strips).to(device)
+    report = load_encoder(path, encoder, device)
+    if report is not None:
+        return encoder.requires_grad_(False).eval(), report
     t0 = time.time()
-    demos = make_demos(cfg)
-    encoder, pretrained = pretrain_encoder(cfg, device)
-    policy = fresh_policy(cfg, device, encoder)
-    broadcast_weights(policy)                          # every rank starts from rank 0's weights
-    start = digest(policy.state_dict())                # recorded: where training began
-    demos = attach_features(policy, demos, cfg.delta)
-    describe(policy, demos, cfg.delta)
-    ck_path = os.path.join(cfg.out, "sft.pt")
-    metrics = os.path.join(cfg.out, "sft.jsonl")
-    log_metrics(metrics, None, "w")  # a fresh file
-    untrained = scored(policy, os.path.join(cfg.out, "untrained"), cfg)
-    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.lr, weight_decay=0.01)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.sft_steps)  # to 0
-    lengths = [len(d["actions"]) for d in demos]
-    sampler = LengthSampler(lengths, cfg.sampling, np.random.default_rng(cfg.seed))
-    progress = Progress(cfg.sft_steps, "sft", "steps")
-    losses = []
-    done = 0  # steps whose update the weights hold: what an interrupted checkpoint records
-    try:
-        for step in range(1, cfg.sft_steps + 1):
-            batch = [demos[i] for i in sampler(cfg.batch)]
-            mine = my_share(batch, [len(d["actions"]) for d in batch])  # this rank's trajectories
-            lr = sched.get_last_lr()[0]
-            loss, slots = il_step(policy, opt, mine, sum(len(d["actions"]) for d in batch))
-            done = step
-            sched.step()
-            losses.append(sum_ranks(loss))
-            log_metrics(metrics, dict(step=step, loss=losses[-1], tokens=int(sum_ranks(slots)),
-                                      lr=lr))
-            progress.update(step, loss=np.mean(losses[-20:]))
-    except KeyboardInterrupt:
-        save_interrupted(ck_path, policy, opt, cfg, "step", done, stage="sft", start=start)
-    save_checkpoint(ck_path, policy, opt, cfg, stage="sft", step=done, start=start)
-    trained = scored(policy, ck_path[:-3], cfg)
-    check = instruction_check(policy, cfg, min(30, cfg.demos))
-    return report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics)
+    houses = -(-cfg.views // VIEWS_PER_HOUSE)          # to train on; then a tenth as many held out
+    first = PRETRAIN_SEEDS + cfg.seed * 10_000_000
+    seeds = [first + i for i in range(houses + max(1, houses // 10))]
+    make = functools.partial(random_views, strips=cfg.strips)
+    views = shared(make, seeds, "views", "houses")
+    frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
+    labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
+    n = VIEWS_PER_HOUSE * houses                       # views before n train E, the rest score it
+    head = nn.Linear(FEAT, LABELS).to(device)          # a linear probe: features linearly readable
+    params = [*encoder.parameters(), *head.parameters()]
+    opt = torch.optim.AdamW(params, lr=3e-3, weight_decay=0.0)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.pretrain_steps)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    progress = Progress(cfg.pretrain_steps, "pretrain", "steps")
+    for step in range(1, cfg.pretrain_steps + 1):
+        idx = my_share(torch.randint(n, (256,), generator=gen))            # this rank's part of 256
+        pred = head(encoder(frames[idx].to(device)))
+        mean = encoder_loss(pred, labels[idx].to(device))     # this rank's mean
+        loss = mean * len(idx) / 256                          # its share of the 256's mean
+        opt.zero_grad()
+        loss.backward()
+        sync_grads(nn.ModuleList([encoder, head]))
+        opt.step()
+        sched.step()
+        progress.update(step, loss=mean.item())
+    with torch.no_grad():
+        pred = head(encoder(frames[n:].to(device))).cpu()
+    y = labels[n:]
+    objects = slice(1, WHAT.stop)                      # the categories, without "no object"
+    has = y[..., objects].sum(-1) > 0.5                # strips mostly showing an object
+    object_right = pred[..., objects].argmax(-1) == y[..., objects].argmax(-1)
+    wall_right = pred[..., WALL].argmax(-1) == y[..., WALL].argmax(-1)
+    report = dict(object_acc=float(object_right[has].float().mean()),
+                  wall_acc=float(wall_right.float().mean()),
+                  seconds=round(time.time() - t0, 1))
+    save_encoder(path, encoder, report)
+    return encoder.requires_grad_(False).eval(), report
 
 
-def outcome_rewards(trajectory):
-    """The REINFORCE++ row's sparse reward: 1 at the last step of a success, 0 everywhere else."""
-    rewards = np.zeros(len(trajectory["actions"]))
-    rewards[-1] = float(trajectory["success"])
-    return rewards
 
-
-def training_episodes(rng, group_size):
-    """The episode seeds of one update: ROLLOUT_BATCH / group_size fresh training episodes (seeds
-    from 10^6, never a held-out house), each rolled out group_size times (the trajectory
-    kernel's group). Where we depart from the paper: it dispatches distinct episodes; here every
-    row rolls each one out group_size times (4: 1,000 houses in 4,000 rollouts), so that all rows
-    train on the same kind of batch and only the kernel differs."""
-    ep = TRAIN_SEEDS + 5_000_000 + rng.integers(0, 10 ** 9, ROLLOUT_BATCH // group_size)
-    return [int(s) for s in np.repeat(ep, group_size)]
-
-
-def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
-    """One HAPO update: roll out ROLLOUT_BATCH new trajectories (group_size rollouts of each
-    training episode), add them to the buffer, their advantages against the whole buffer (Eq. 3,
-    4, 9), a PPO pass over them (Eq. 11). Returns the new trajectories, their estimate (A, G, V),
-    the PPO statistics and the rollout's seconds."""
-    t0 = time.time()
-    seeds = training_episodes(rng, cfg.group_size)
-    mine = my_share(list(range(ROLLOUT_BATCH)))      # this rank's rollouts; then every rank has all
-    keys = [(cfg.seed, u, i) for i in mine]
-    trajs = rollout(policy, [seeds[i] for i in mine], keys, RL_STEPS, cfg.delta,
-                    rows=ROLLOUT_BATCH, record=True)
-    trajs = gather_ranks(trajs)
-    seconds = time.time() - t0
-    for tr in trajs:
-        if cfg.reward == "sparse":
-            tr["rewards"] = outcome_rewards(tr)
-        buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
-    rewards, groups, dists = zip(*buffer)
-    est = hapo_advantages(rewards, groups, len(trajs), dists=dists, **estimator(cfg))
-    stats = []
-    for _ in range(cfg.ppo_epochs):
-        stats += ppo_update(policy, ref, opt, trajs, est[0], rng.permutation(len(trajs)), gen)
-    return trajs, est, stats, seconds
-
-
-def stage_rl(cfg, device):
-    """Section IV-C's second stage: HAPO fine-tuning of the SFT checkpoint against its frozen copy
-    (the KL reference), evaluated before and after on held-out houses."""
-    torch.manual_seed(cfg.seed)  # nothing below draws from it: seeded so that any draw repeats
-    sft_path = os.path.join(cfg.out, "sft.pt")
-    policy, ck = load_checkpoint(sft_path, device, make_command(sft_path))
-    start_notes(sft_path, ck, cfg)
-    ref = copy.deepcopy(policy).eval().requires_grad_(False)                # the frozen SFT policy
-    start = digest(policy.state_dict())                # recorded: where training began
-    opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
-    name = run_name(cfg)
-    ck_path = os.path.join(cfg.out, name + ".pt")
-    metrics = os.path.join(cfg.out, name + ".jsonl")
-    log_metrics(metrics, None, "w")  # a fresh file
-    t0 = time.time()
-    before = scored(policy, os.path.join(cfg.out, "sft"), cfg)
-    rng = np.random.default_rng(cfg.seed + 1)         # alike on every rank
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
-    buffer = deque(maxlen=BUFFER)
-    meter = RLMeter(cfg)
-    evals = []
-    updates = cfg.episodes // ROLLOUT_BATCH
-    progress = Progress(updates, "rl", "updates")
-    done = 0  # updates the weights hold: what an interrupted checkpoint records
-    try:
-        for u in range(1, updates + 1):
-            t_u = time.time()
-            trajs, est, stats, t_rollout = rl_update(policy, ref, opt, cfg, buffer, u, rng, gen)
-            done = u
-            rec = meter.record(u, buffer, trajs, est, stats, time.time() - t_u, t_rollout)
-            log_metrics(metrics, rec)
-            progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"],
-                            ent=rec["entropy"])
-            if cfg.eval_every and u % cfg.eval_every == 0 and u < updates:
-                evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
-                log_metrics(metrics, dict(eval=evals[-1]))
-    except KeyboardInterrupt:
-        save_interrupted(ck_path, policy, opt, cfg, "update", done, stage="rl", start=start)
-    save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=done, start=start)
-    after = scored(policy, ck_path[:-3], cfg)
-    return report_rl(cfg, before, after, meter, evals, done, t0, ck_path, metrics)
-
-
-# ============================================================================ appendix: machinery
-# What the core calls but a reader of the paper can skip: data-parallel ranks and their launcher,
-# perception pretraining, caches and checkpoints, metrics and progress lines, evaluation seeds and
-# the table, pictures, the bench and the CLI.
+# ======================================================================= appendix B: the machinery
+# What the method calls but a reader of the paper can skip: data-parallel ranks and their launcher,
+# caches and checkpoints, metrics and progress lines, evaluation seeds and the table, pictures,
+# the bench and the CLI.
 
 # ---------------------------------------------------------------- data-parallel ranks
 # Every rank runs this same program on its share of the episodes and gradients; these helpers put
@@ -1956,114 +2036,6 @@ def launch(fn, n, *args, device=torch.device("cpu")):
     return [done[r][1] for r in range(n)]
 
 
-# ---------------------------------------------------------------- perception pretraining
-# Our stand-in for the pretrained vision tower the paper's VLM brings: E learns for about a
-# minute from labels the raycaster gives for free (what each strip's columns hit, and how far).
-LABELS = len(OBJECTS) + 1 + len(ROOM_TYPES) + 2   # per strip: what (objects, none; wall), how far
-WHAT = slice(0, len(OBJECTS) + 1)                 # ... laid out: no object, then each category,
-WALL = slice(WHAT.stop, WHAT.stop + len(ROOM_TYPES))  # each room type's wall, the two log depths
-DEPTH = slice(WALL.stop, LABELS)
-PRETRAIN_SEEDS = 3_000_000     # training houses from here; one more in ten scores E
-VIEWS_PER_HOUSE = 100
-
-
-def strip_labels(cols, strips):
-    """Per strip, from render's columns (N, IMG_W, 4): the share of its columns whose ray hits each
-    object category or none, the share hitting each room type's wall, the mean log depth of the
-    wall, and of the object where one shows (0 where none). (N, P, LABELS) float32."""
-    N = len(cols)
-    obj = cols[..., 0].astype(int)
-    room = cols[..., 1].astype(int)
-
-    def per_strip(x, P=strips):
-        return x.reshape(N, P, IMG_W // P, *x.shape[2:])
-    what = per_strip(np.eye(len(OBJECTS) + 1)[obj + 1]).mean(2)        # column 0: no object
-    wall = per_strip(np.eye(len(ROOM_TYPES))[room]).mean(2)
-    shows = per_strip(obj >= 0)
-    log_obj = per_strip(np.log(np.where(obj >= 0, cols[..., 2], 1.0)))
-    obj_depth = log_obj.sum(2) / np.maximum(shows.sum(2), 1)
-    wall_depth = per_strip(np.log(cols[..., 3])).mean(2)
-    labels = [what, wall, wall_depth[..., None], obj_depth[..., None]]
-    return np.concatenate(labels, -1).astype(np.float32)
-
-
-def random_views(seed, strips):
-    """VIEWS_PER_HOUSE views of training house `seed` from random free poses (at the agent's
-    headings): their frames (n, H, W, 3) and the labels of their `strips` strips. Perception
-    pretraining's data."""
-    rng = np.random.default_rng(seed)
-    house = make_house(rng)
-    free = np.argwhere(Grid(house).free)
-    body = Body(house)
-    frames = []
-    cols = []
-    for iy, ix in free[rng.integers(len(free), size=VIEWS_PER_HOUSE)]:
-        x, y = (ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL
-        body.place(x, y, int(rng.integers(360 // TURN_DEG)))
-        img, _, c = render(body, house)
-        frames.append(img)
-        cols.append(c)
-    return np.stack(frames), strip_labels(np.stack(cols), strips)
-
-
-def encoder_loss(pred, y):
-    """Soft cross-entropy on what the strip shows (objects, walls), squared error on the depths."""
-    def ce(p, q):
-        return -(q * F.log_softmax(p, -1)).sum(-1).mean()
-    return (ce(pred[..., WHAT], y[..., WHAT]) + ce(pred[..., WALL], y[..., WALL])
-            + F.mse_loss(pred[..., DEPTH], y[..., DEPTH]))
-
-
-def pretrain_encoder(cfg, device):
-    """Perception pretraining, cached in the run folder under a key of what it depends on. Returns
-    the frozen encoder and its report: held-out accuracy of the strip's main object category (on
-    strips showing one), of its wall's room type, and the seconds spent."""
-    torch.manual_seed(cfg.seed)
-    path = os.path.join(cfg.out, f"encoder-{encoder_key(cfg)}.pt")
-    encoder = Encoder(cfg.strips).to(device)
-    report = load_encoder(path, encoder, device)
-    if report is not None:
-        return encoder.requires_grad_(False).eval(), report
-    t0 = time.time()
-    houses = -(-cfg.views // VIEWS_PER_HOUSE)          # to train on; then a tenth as many held out
-    first = PRETRAIN_SEEDS + cfg.seed * 10_000_000
-    seeds = [first + i for i in range(houses + max(1, houses // 10))]
-    make = functools.partial(random_views, strips=cfg.strips)
-    views = shared(make, seeds, "views", "houses")
-    frames = torch.as_tensor(np.concatenate([v[0] for v in views]))
-    labels = torch.as_tensor(np.concatenate([v[1] for v in views]))
-    n = VIEWS_PER_HOUSE * houses                       # views before n train E, the rest score it
-    head = nn.Linear(FEAT, LABELS).to(device)          # a linear probe: features linearly readable
-    params = [*encoder.parameters(), *head.parameters()]
-    opt = torch.optim.AdamW(params, lr=3e-3, weight_decay=0.0)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1 - s / cfg.pretrain_steps)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    progress = Progress(cfg.pretrain_steps, "pretrain", "steps")
-    for step in range(1, cfg.pretrain_steps + 1):
-        idx = my_share(torch.randint(n, (256,), generator=gen))            # this rank's part of 256
-        pred = head(encoder(frames[idx].to(device)))
-        mean = encoder_loss(pred, labels[idx].to(device))     # this rank's mean
-        loss = mean * len(idx) / 256                          # its share of the 256's mean
-        opt.zero_grad()
-        loss.backward()
-        sync_grads(nn.ModuleList([encoder, head]))
-        opt.step()
-        sched.step()
-        progress.update(step, loss=mean.item())
-    with torch.no_grad():
-        pred = head(encoder(frames[n:].to(device))).cpu()
-    y = labels[n:]
-    objects = slice(1, WHAT.stop)                      # the categories, without "no object"
-    has = y[..., objects].sum(-1) > 0.5                # strips mostly showing an object
-    object_right = pred[..., objects].argmax(-1) == y[..., objects].argmax(-1)
-    wall_right = pred[..., WALL].argmax(-1) == y[..., WALL].argmax(-1)
-    report = dict(object_acc=float(object_right[has].float().mean()),
-                  wall_acc=float(wall_right.float().mean()),
-                  seconds=round(time.time() - t0, 1))
-    save_encoder(path, encoder, report)
-    return encoder.requires_grad_(False).eval(), report
-
-
 # ---------------------------------------------------------------- caches and checkpoints
 # What a cache depends on, named explicitly: the code it runs (functions and classes, hashed by
 # their source) and the module constants it reads (by name, hashed by value), plus its settings.
@@ -2111,6 +2083,20 @@ def encoder_key(cfg):
     constants = WORLD_CONSTANTS + ("FEAT", "LABELS", "WHAT", "WALL", "DEPTH", "PRETRAIN_SEEDS",
                                    "VIEWS_PER_HOUSE")
     return cache_key(code, constants, cfg.seed, cfg.views, cfg.pretrain_steps, cfg.strips)
+
+
+DEMO_ARRAYS = ("frames", "actions", "sees")  # per-step arrays of a demonstration, as cached
+
+
+def make_demos(cfg):
+    """Demonstrations on training houses, generated once (each rank its share) and cached in the
+    run folder under a key of everything they depend on (demos_key)."""
+    seeds = [TRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(cfg.demos)]
+
+    def make():  # rank 0 receives them all (it writes the cache), the others None
+        rate = {"success": lambda ds: 100 * np.mean([d["success"] for d in ds])}
+        return shared(demonstrate, seeds, "demos", "demos", everywhere=False, **rate)
+    return cached_demos(os.path.join(cfg.out, f"demos-{demos_key(cfg)}.npz"), make)
 
 
 def cached_demos(path, make):
@@ -2370,8 +2356,8 @@ class RLMeter:
         est = {cfg.kernel: trained}
         for k in KERNELS:
             if k != cfg.kernel:
-                kw = dict(estimator(cfg), kernel=k, loo=True)
-                est[k] = hapo_advantages(rewards, groups, len(trajs), dists=dists, **kw)
+                est[k] = hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma,
+                                         dists=dists)
         ve_u = {k: value_error(*est[k][1:]) for k in KERNELS}
         ve_mean = {k: {b: float(e.mean()) if len(e) else None for b, e in v.items()}
                    for k, v in ve_u.items()}
@@ -2469,6 +2455,20 @@ TABLE_PAIRS = ((("timestep", "dense"), "SFT"), (("constant", "sparse"), "SFT"),
 # they are: sampling is keyed by episode, and the ranks' summed gradients are one process's).
 NOT_TRAINING = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every", "checkpoint",
                 "eval_seeds", "train_seeds")
+
+
+def held_out(policy, cfg, label):
+    """The held-out episodes, each rank rolling out its share (sampling keyed by the run seed and
+    the episode seed: the same episodes for any number of ranks), all of them on every rank."""
+    seeds = my_share(list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)))
+    keys = [(cfg.seed, s) for s in seeds]
+    episodes = rollout(policy, seeds, keys, EVAL_STEPS, cfg.delta, rows=32, label=f"eval {label}")
+    return gather_ranks(episodes)
+
+
+def evaluate(policy, cfg, label):
+    """The held-out table."""
+    return summarize(held_out(policy, cfg, label))
 
 
 def mean_and_std(summaries):
@@ -3131,6 +3131,34 @@ def imitation_rate(policy, demos, cfg, seconds=10.0):
 
 
 # ---------------------------------------------------------------- the CLI
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(Config):
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
+                       choices=f.metadata["choices"], help=f.metadata["help"])
+    cfg = Config(**vars(p.parse_args(argv)))
+    for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
+        v = getattr(cfg, f.name)
+        lo = f.metadata["lo"]
+        hi = f.metadata["hi"]
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(v, float) and not math.isfinite(v):
+            p.error(f"{flag} {v} must be a finite number")
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            p.error(f"{flag} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
+    if cfg.d_model % cfg.heads or (cfg.d_model // cfg.heads) % 2:
+        p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads} into heads of "
+                f"an even width (RoPE turns pairs of channels)")
+    if IMG_W % cfg.strips or (IMG_W // cfg.strips) % 4:
+        p.error(f"--strips {cfg.strips} must cut the {IMG_W} columns into strips of a multiple of "
+                f"4 columns (the encoder's 4 x 4 patches): 1, 2, 4, 8 or 16")
+    if cfg.ranks > cfg.batch:
+        p.error(f"--ranks {cfg.ranks} needs --batch of at least as many trajectories "
+                f"(got {cfg.batch})")
+    return cfg
+
+
 def pick_device(name):
     if name == "cuda" and not torch.cuda.is_available():
         sys.exit("error: --device cuda asked for, but torch sees no CUDA device")

@@ -812,27 +812,22 @@ def test_discounted_returns():
 def test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus(n_new):
     rng = np.random.default_rng(n_new)
     R = ragged(rng, 12)
-    A, G, V = L.hapo_advantages(
-        R, list(range(12)), n_new, "constant", gamma=0.95, loo=False, norm="batch"
-    )
+    A, G, V = L.hapo_advantages(R, list(range(12)), n_new, "constant", gamma=0.95, loo=False)
     ref = whiten([returns(r, 0.95) for r in R[-n_new:]])
     for a, b in zip(A, ref):
         np.testing.assert_allclose(a, b, atol=1e-10)
     # outcome rewards, outcome features, leave-one-out: the LOO baseline is affine in the score
     R = ragged(rng, 12, outcome=True)
-    A, _, _ = L.hapo_advantages(
-        R, list(range(12)), n_new, "constant", gamma=1.0, loo=True, outcome=True, norm="batch"
-    )
-    for a, b in zip(A, whiten([returns(r, 1.0) for r in R[-n_new:]])):
+    G = [returns(r, 1.0) for r in R]
+    A = whiten([g - v for g, v in zip(G[-n_new:], outcome_baseline(R, "constant", n_new, True))])
+    for a, b in zip(A, whiten(G[-n_new:])):
         np.testing.assert_allclose(a, b, atol=1e-10)
 
 
 def test_leave_one_out_with_dense_rewards_is_not_reinforce_plus_plus():
     rng = np.random.default_rng(3)
     R = ragged(rng, 10)
-    A, _, _ = L.hapo_advantages(
-        R, list(range(10)), 10, "constant", gamma=0.95, loo=True, norm="batch"
-    )
+    A, _, _ = L.hapo_advantages(R, list(range(10)), 10, "constant", gamma=0.95, loo=True)
     ref = whiten([returns(r, 0.95) for r in R])
     assert max(np.abs(a - b).max() for a, b in zip(A, ref)) > 1e-3
 
@@ -878,23 +873,27 @@ def grpo(scores, groups):
     return out
 
 
+def outcome_baseline(R, kernel, n_new, loo, groups=None):
+    """longnav's baseline with one regression sample per trajectory, its return G_0 (gamma 1)."""
+    feat, K = L.kernel_features(kernel, None, [len(r) for r in R], groups)
+    return L.baseline([returns(r, 1.0) for r in R], feat, K, n_new, loo=loo, outcome=True)
+
+
 def test_trajectory_kernel_outcome_no_loo_group_norm_is_grpo():
     rng = np.random.default_rng(4)
     groups = [0, 0, 0, 0, 1, 1, 1, 2, 3, 3]
     R = ragged(rng, len(groups), outcome=True)
     R[5] = R[4] * 1.0                                # ties are fine
-    A, _, _ = L.hapo_advantages(
-        R, groups, len(R), "trajectory", gamma=1.0, loo=False, outcome=True, norm="group"
-    )
+    V = outcome_baseline(R, "trajectory", len(R), False, groups)
+    A = L.group_standardise([returns(r, 1.0) - v for r, v in zip(R, V)], groups)
     ref = grpo([r.sum() for r in R], groups)
     for a, b, r, g in zip(A, ref, R, groups):
         # documented difference: 0, not verl's raw score
         lone = groups.count(g) == 1
         np.testing.assert_allclose(a, np.full(len(r), 0.0 if lone else b), atol=1e-9)
     same = [np.r_[np.zeros(3), 2.0] for _ in range(3)]  # all-equal group: zero advantage
-    A, _, _ = L.hapo_advantages(
-        same, [7, 7, 7], 3, "trajectory", gamma=1.0, loo=False, outcome=True, norm="group"
-    )
+    V = outcome_baseline(same, "trajectory", 3, False, [7, 7, 7])
+    A = L.group_standardise([returns(r, 1.0) - v for r, v in zip(same, V)], [7, 7, 7])
     assert all(np.all(a == 0) for a in A)
 
 
@@ -903,9 +902,8 @@ def test_trajectory_kernel_outcome_loo_no_norm_is_rloo():
     groups = [0, 0, 0, 1, 1, 2]
     R = ragged(rng, len(groups), outcome=True)
     s = np.array([r.sum() for r in R])
-    A, _, _ = L.hapo_advantages(
-        R, groups, len(R), "trajectory", gamma=1.0, loo=True, outcome=True, norm="none"
-    )
+    V = outcome_baseline(R, "trajectory", len(R), True, groups)
+    A = [returns(r, 1.0) - v for r, v in zip(R, V)]
     for i, a in enumerate(A):
         others = [s[j] for j in range(len(s)) if groups[j] == groups[i] and j != i]
         # a group of one passes through (verl)
@@ -944,17 +942,15 @@ def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
     rng = np.random.default_rng(6)
     R = ragged(rng, 7, hi=25)
     G_ref, V_ref = naive_baseline(R, 0.9, 4.0)
-    A, G, V = L.hapo_advantages(
-        R, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none"
-    )
-    for a, g, v, gr, vr in zip(A, G, V, G_ref, V_ref):
+    A, G, V = L.hapo_advantages(R, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True)
+    A_ref = whiten([gr - vr for gr, vr in zip(G_ref, V_ref)])
+    for a, g, v, gr, vr, ar in zip(A, G, V, G_ref, V_ref, A_ref):
         np.testing.assert_allclose(v, vr, atol=1e-10)
-        np.testing.assert_allclose(a, gr - vr, atol=1e-10)
+        np.testing.assert_allclose(g, gr, atol=1e-10)
+        np.testing.assert_allclose(a, ar, atol=1e-10)
     R2 = [r.copy() for r in R]
     R2[3] = R2[3] * 10 + 5                           # trajectory 3's own returns change ...
-    _, _, V2 = L.hapo_advantages(
-        R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True, norm="none"
-    )
+    _, _, V2 = L.hapo_advantages(R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9)
     np.testing.assert_allclose(V2[3], V[3], atol=1e-10)    # ... its baseline does not
     assert np.abs(V2[0] - V[0]).max() > 1e-6               # the others' do
 
@@ -965,7 +961,7 @@ def test_a_step_far_from_every_other_sample_keeps_its_kernel_regression():
     rng = np.random.default_rng(8)
     R = ragged(rng, 5, lo=20, hi=40) + [rng.normal(size=350)]
     G_ref, V_ref = naive_baseline(R, 0.95, 30.0)
-    _, _, V = L.hapo_advantages(R, list(range(6)), 1, "timestep", sigma=30.0, norm="none")
+    _, _, V = L.hapo_advantages(R, list(range(6)), 1, "timestep", sigma=30.0)
     np.testing.assert_allclose(V[0], V_ref[-1], rtol=1e-9, atol=1e-12)
     assert np.all(V[0][300:] != 0)
 
@@ -976,12 +972,11 @@ def test_distance_kernel_regresses_on_the_steps_still_to_walk():
     # geodesic distance before each step, and at the end
     D = [rng.uniform(0, 12, len(r) + 1) for r in R]
     G_ref, V_ref = naive_baseline(R, 0.9, 5.0, lambda i, t: round(D[i][t] / 0.25))
-    A, G, V = L.hapo_advantages(
-        R, list(range(6)), 6, "distance", sigma=5.0, gamma=0.9, loo=True, norm="none", dists=D
-    )
-    for a, v, gr, vr in zip(A, V, G_ref, V_ref):
+    A, G, V = L.hapo_advantages(R, list(range(6)), 6, "distance", sigma=5.0, gamma=0.9, dists=D)
+    A_ref = whiten([gr - vr for gr, vr in zip(G_ref, V_ref)])
+    for a, v, vr, ar in zip(A, V, V_ref, A_ref):
         np.testing.assert_allclose(v, vr, atol=1e-10)
-        np.testing.assert_allclose(a, gr - vr, atol=1e-10)
+        np.testing.assert_allclose(a, ar, atol=1e-10)
     with pytest.raises(ValueError, match="dists"):
         L.hapo_advantages(R, list(range(6)), 6, "distance")
 
@@ -1001,15 +996,11 @@ def test_return_correlation_is_pearsons():
 def test_timestep_kernel_limits():
     rng = np.random.default_rng(7)
     R = ragged(rng, 8, lo=5, hi=30)
-    wide = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e7, gamma=0.95, norm="none")[
-        2
-    ]
-    const = L.hapo_advantages(R, list(range(8)), 8, "constant", gamma=0.95, norm="none")[2]
+    wide = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e7, gamma=0.95)[2]
+    const = L.hapo_advantages(R, list(range(8)), 8, "constant", gamma=0.95)[2]
     for a, b in zip(wide, const):
         np.testing.assert_allclose(a, b, atol=1e-6)
-    narrow = L.hapo_advantages(
-        R, list(range(8)), 8, "timestep", sigma=1e-2, gamma=0.95, norm="none"
-    )[2]
+    narrow = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e-2, gamma=0.95)[2]
     G = [returns(r, 0.95) for r in R]
     for i, v in enumerate(narrow):
         for t in range(len(v)):
@@ -1020,21 +1011,20 @@ def test_timestep_kernel_limits():
 
 def test_degenerate_buffers_give_finite_documented_values():
     one = [np.array([1.0, 2.0, -1.0])]
-    A, G, V = L.hapo_advantages(one, [0], 1, "timestep", norm="none")
+    A, G, V = L.hapo_advantages(one, [0], 1, "timestep")
     np.testing.assert_allclose(V[0], 0.0)                      # nobody to leave out to: no baseline
-    np.testing.assert_allclose(A[0], returns(one[0], 0.95))
-    A, _, _ = L.hapo_advantages(one, [0], 1, "timestep", norm="batch")
+    np.testing.assert_allclose(G[0], returns(one[0], 0.95))
     assert np.all(np.isfinite(A[0]))
     same = [np.r_[np.zeros(k - 1), 1.0] for k in (2, 4, 7, 4, 9)]   # gamma = 1: every G_t is 1
-    A, _, _ = L.hapo_advantages(same, list(range(5)), 5, "timestep", gamma=1.0, norm="batch")
+    A, _, _ = L.hapo_advantages(same, list(range(5)), 5, "timestep", gamma=1.0)
     assert all(np.allclose(a, 0, atol=1e-6) for a in A)          # equal returns: zero advantage
     short = [np.array([x]) for x in (1.0, -1.0, 3.0)]
-    A, _, V = L.hapo_advantages(short, [0, 1, 2], 3, "timestep", norm="batch")
+    A, _, V = L.hapo_advantages(short, [0, 1, 2], 3, "timestep")
     np.testing.assert_allclose([v[0] for v in V], [1.0, 2.0, 0.0])
     assert all(np.all(np.isfinite(a)) for a in A)
     # steps only one trajectory reached
     lone = [np.ones(3), np.ones(300)]
-    A, _, V = L.hapo_advantages(lone, [0, 1], 2, "timestep", sigma=1.0, norm="batch")
+    A, _, V = L.hapo_advantages(lone, [0, 1], 2, "timestep", sigma=1.0)
     assert np.all(np.isfinite(V[1])) and np.all(np.isfinite(A[1])) and V[1][-1] == 0.0
 
 
@@ -1133,7 +1123,7 @@ def test_the_dual_clip_and_clipcov_together():
     adv = torch.tensor([-2.0, 2.0, 0.1])
     ref = torch.log_softmax(logits, -1).detach()
     pg, kl, steps = L.ppo_terms(logits, actions, old, adv, ref)
-    assert steps[:, 2].tolist() == [0.0, 1.0, 0.0]                # step 0 is not PPO-clipped
+    assert steps.clipped.tolist() == [0.0, 1.0, 0.0]                # step 0 is not PPO-clipped
     frozen = L.clipcov(steps, torch.Generator().manual_seed(0), ratio=0.5)
     assert frozen.tolist() == [True, False, False]                # ... so ClipCov may choose it
     assert pg[0].item() == pytest.approx(6.0)                     # -3 A: the dual cap ...
