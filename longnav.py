@@ -7,7 +7,7 @@ a small vision encoder pretrained on the camera's free labels and then frozen (t
 tower), a tiny multi-turn transformer with a KV cache and online token pruning, a length-balanced
 imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO objective.
 
-    python longnav.py --stage sft     # encoder pretraining + imitation warm-up, on held-out houses
+    python longnav.py --stage sft     # encoder pretraining + imitation warm-up, then held-out SR
     python longnav.py --stage rl      # HAPO fine-tuning of the SFT checkpoint
     python longnav.py --stage eval    # a checkpoint's held-out table over evaluation seeds
     python longnav.py --stage table   # the paper's Table III: every RL row over training seeds
@@ -17,25 +17,30 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
                                                         # table use every core by default: --ranks)
 
 Reading guide. The method comes first, in the paper's order; a reader who stops at Appendix A has
-read all of it. A line implementing the paper's equation n says "Eq. (n)", the equation above it.
-  1. The task (Sec. III-A)          NavEnv: reset, step, the dense reward, success and SPL
+read all of it. A line implementing the paper's equation n ends in "# Eq. (n)", the equation
+written out in the comment above it or in its function's docstring.
+  1. The task (Sec. III-A)          NavEnv: reset, step, the dense reward, success and SPL;
+                                    summarize: SR and SPL by horizon bin
   2. The rollout (Sec. III-B, IV-A) Encoder: x_t = E(v_t) (Eq. 5); Pruner: the mask m_t (Eq. 6);
                                     Policy.tokens: the state s_t (Eq. 7); KVCache, Policy.step:
-                                    the multi-turn policy (Eq. 2); sample: a_t ~ pi (Eq. 1, 8)
+                                    the multi-turn policy (Eq. 2); sample: a_t ~ pi (Eq. 1, 8);
+                                    rollout: all of it, batched; Policy.forward: the same logits
+                                    in one teacher-forced pass (imitation, PPO)
   3. HAPO (Sec. III-C, IV-B)        discounted_returns: G (Eq. 3); kernel_features: f and K
-                                    (Eq. 9); baseline: the leave-one-out V (Eq. 4);
-                                    hapo_advantages: A = G - V, whitened (Eq. 3, 11)
-  4. Training (Sec. IV-C)           il_loss, il_step (Eq. 10); ppo_terms, clipcov, ppo_loss,
-                                    ppo_update (Eq. 11); stage_sft, rl_update, stage_rl
+                                    (Eq. 9); baseline: the leave-one-out V (Eq. 4); whiten:
+                                    A_norm (Eq. 11); hapo_advantages: all of it; beside it the
+                                    special cases (REINFORCE++, GRPO: group_standardise, RLOO)
+  4. Training (Sec. IV-C)           LengthSampler, il_loss, il_step (Eq. 10); ppo_terms, clipcov,
+                                    ppo_loss, ppo_update (Eq. 11); stage_sft, rl_update, stage_rl
   Appendix A, the world (Habitat's stand-in): the house, its physics, the occupancy grid and its
     geodesic fields, the camera, the episodes, the demonstrator, the encoder's pretraining.
   Appendix B, the machinery: ranks, caches and checkpoints, metrics and reports, evaluation
     records and the table, pictures, the bench, the CLI.
-The method reaches the appendices through these names only: episode, demonstrate,
-pretrain_encoder (A); my_share, gather_ranks, all_cat, sum_ranks, sync_grads, broadcast_weights,
-shared (the ranks' shares); cached_demos, demos_key, digest, save_checkpoint, save_interrupted,
+The method reaches the appendices through these names only: episode, Body, render, IMG_H, IMG_W,
+pretrain_encoder (A); my_share, gather_ranks, all_cat, sum_ranks, broadcast_weights, apply_grads
+(the ranks' shares, the optimiser step); make_demos, digest, save_checkpoint, save_interrupted,
 load_checkpoint, make_command, start_notes, run_name (files); Progress, log_metrics, RLMeter,
-scored, describe, instruction_check, report_sft, report_rl (what a run prints and records).
+scored, evaluate, describe, instruction_check, report_sft, report_rl (what a run prints).
 """
 import argparse
 import contextlib
@@ -130,10 +135,11 @@ class Config:
                       lo=1)
     strips: int = _opt(4, "visual tokens per frame: the frame cut into this many column strips",
                        lo=1)
+
+
 # ============================================================================ 1. the task
-# Sec. III-A, ObjectNav: in a house never seen, find an object of the instruction's category and
-# STOP near it, within a step budget. The actions and constants are Habitat's ObjectNav defaults
-# (Section V and the appendix); the house itself is Appendix A.
+# Sec. III-A, ObjectNav: in an unseen house, STOP near an object of the instruction's category
+# within a step budget; the actions and constants are Habitat's defaults (the house: Appendix A).
 ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
 STOP, FORWARD, LEFT, RIGHT = range(4)
 STEP_M, TURN_DEG = 0.25, 30                  # a forward step (m), a turn (degrees)
@@ -209,9 +215,7 @@ BINS = ("<50", "50-200", ">200")  # the paper's oracle-horizon bins
 
 
 def horizon_bin(h):
-    if h < 50:
-        return "<50"
-    return "50-200" if h <= 200 else ">200"
+    return "<50" if h < 50 else "50-200" if h <= 200 else ">200"
 
 
 def summarize(episodes):
@@ -270,13 +274,10 @@ def kept_first(keep):
 class Pruner:
     """Online token pruning (Eq. 6) for a batch of rows, each an episode: a visual token is kept
     iff the maximum cosine similarity of its frozen-encoder feature x_t to the kept visual tokens
-    of the row's earlier steps is below delta. Causal by construction; the first frame is always
-    kept whole; delta >= 1 keeps everything.
-
-    Where we depart from the paper: Eq. (6) compares x_t with the cached attention keys k_1..t-1,
-    by their raw product; we compare it with the kept frozen-encoder features, by the cosine. A key
-    depends on the weights being trained, a frozen feature does not, so a trajectory's mask is
-    fixed once recorded and imitation and PPO can replay it exactly, in SFT and RL alike."""
+    of the row's earlier steps is below delta (the first frame is kept whole; delta >= 1 keeps
+    all). Where we depart from the paper: Eq. (6) compares x_t with the cached keys k_1..t-1 by
+    their raw product; ours, with the kept frozen features by the cosine. A key changes as the
+    weights train, a frozen feature does not, so a recorded mask replays exactly in training."""
 
     def __init__(self, rows, delta, max_steps, strips, device="cpu"):
         self.delta = delta
@@ -338,14 +339,14 @@ class KVCache:
     """The conversation so far (Eq. 2): every layer's keys and values of a batch of rows,
     pre-allocated, row r holding n[r] tokens. A step appends each row's new tokens at n[r]..
     (begin, then insert in each layer), attends to everything before, and advances n by the
-    tokens it kept. Keys are stored after RoPE: each is rotated once by its own step's angle, and
-    a score depends only on the difference of the two angles, so later steps never rotate the
-    history again."""
+    tokens it kept. Keys are stored after RoPE: a score depends only on the difference of two
+    tokens' angles, so the history is never rotated again."""
 
     def __init__(self, layers, rows, max_steps, strips, heads, head_dim, device):
         # a conversation holds at most 1 + max_steps (P + 1) tokens (the instruction, then per
         # step P visual and one action token); every row writes the batch's widest step (up to
-        # P + 2 tokens, its own and then padding), so a full row needs P + 2 slots beyond
+        # P + 2 tokens, its own and then padding), so its last write, at a full row's end, needs
+        # P + 2 slots beyond
         capacity = 1 + max_steps * (strips + 1) + strips + 2
         self.k = torch.zeros(layers, rows, capacity, heads, head_dim, device=device)
         self.v = torch.zeros_like(self.k)
@@ -458,14 +459,15 @@ class Policy(nn.Module):
         t = 0 only), P visual tokens (valid where kept; only those are projected), previous
         action]. Together with the cache of earlier steps, the state of Eq. (7):
         s_t = {k_1..t-1, v_1..t-1, e_{t-1}, f_t}."""
-        N, s = feats.shape[0], self.slot.weight
-        vis = torch.zeros(N, self.P, s.shape[1], device=s.device)
+        N, slots = feats.shape[0], self.slot.weight
+        vis = torch.zeros(N, self.P, slots.shape[1], device=slots.device)
         # f_t = m_t x_t: only the kept visual tokens exist
         vis[keep] = self.proj(feats[keep])                                   # Eq. (6)
-        instruction = self.instr(cat) + s[self.slot_instr]
-        # e_{t-1} = D(a_{t-1}), with the goal restated
-        e = self.act(prev) + self.instr(cat) + s[self.slot_act]             # Eq. (5)
-        x = torch.cat([instruction[:, None], vis + s[:self.P], e[:, None]], 1)       # Eq. (7)
+        instruction = self.instr(cat) + slots[self.slot_instr]
+        # e_{t-1} = D(a_{t-1}) (self.act is D), with the goal restated
+        e = self.act(prev) + self.instr(cat) + slots[self.slot_act]         # Eq. (5)
+        # e_{t-1} goes last: pi(. | s_t) is read at a token pruning never drops, after f_t
+        x = torch.cat([instruction[:, None], vis + slots[:self.P], e[:, None]], 1)   # Eq. (7)
         valid = torch.cat([(t == 0)[:, None], keep, torch.ones_like(keep[:, :1])], 1)
         return x, valid, t[:, None].expand(valid.shape)
 
@@ -490,7 +492,8 @@ class Policy(nn.Module):
         pos = pos.gather(1, order)
         logits = self.trunk(x, pos, cache.begin(order.shape[1]), cache)          # Eq. (2)
         cache.advance(k)
-        # pi(. | s_t) is read at the row's last new token, e_{t-1}
+        # pi(. | s_t) is read at the row's last new token, e_{t-1}, at k - 1 (an idle row, k = 0,
+        # reads slot 0, and its value is never used)
         return logits[torch.arange(len(k)), (k - 1).clamp(min=0), :len(ACTIONS)]
 
     def forward(self, episodes, padded=None):
@@ -513,7 +516,7 @@ class Policy(nn.Module):
         cat = torch.as_tensor(np.repeat([e["cat"] for e in episodes], T), device=dev)
         x, valid, pos = self.tokens(feats, prev, t, keep, cat)
         is_act = torch.zeros_like(valid)
-        is_act[:, -1] = True
+        is_act[:, -1] = True                            # e_{t-1}: where a_t is read
         seqs = [(x_[v_], p_[v_], a_[v_]) for x_, p_, a_, v_ in  # each episode's valid tokens
                 zip(*(z.split(T) for z in (x, pos, is_act, valid)))]
         L = max(len(x_) for x_, _, _ in seqs)
@@ -535,9 +538,9 @@ class Policy(nn.Module):
 
 def sample(p, u):
     """a_t ~ pi_theta(. | s_t) (Eq. 1, 8) for rows of action probabilities p (B, 4), by the inverse
-    CDF: the first action whose cumulative probability exceeds u ~ U(0, 1), u scaled by the row's
+    CDF: the first action whose cumulative probability reaches u ~ U(0, 1), u scaled by the row's
     total (float probabilities need not sum to exactly 1)."""
-    return (np.cumsum(p, 1) < u[:, None] * p.sum(1, keepdims=True)).sum(1)          # Eq. (8)
+    return (np.cumsum(p, 1) < u[:, None] * p.sum(1, keepdims=True)).sum(1)     # Eq. (1), (8)
 
 
 @torch.no_grad()
@@ -641,7 +644,7 @@ def kernel_features(kernel, sigma, lens, groups=None, dists=None):
             feat = [np.round(np.asarray(d, float)[:n] / STEP_M).astype(int)
                     for d, n in zip(dists, lens)]
         b = np.arange(max(f.max() for f in feat) + 1)
-        # K(f, f') = exp(-|f - f'|^2 / (2 sigma^2)), tabulated once over the integer bins
+        # Eq. (9)'s kernel K(f, f') = exp(-|f - f'|^2 / (2 sigma^2)), tabulated over the bins
         K = np.exp(-(b[:, None] - b[None]) ** 2 / (2 * sigma ** 2))                 # Eq. (9)
     elif kernel == "trajectory":
         _, gid = np.unique(np.asarray(groups), return_inverse=True)
@@ -680,6 +683,7 @@ def baseline(G, feat, K, n_new, loo=True, outcome=False):
         S_o, N_o = S, N
         if loo:  # j != i: the others' totals, trajectory i's own samples taken out bin by bin
             N_o = N - np.bincount(xs[i], minlength=len(K))                # exact: counts
+            # S exactly 0 where no other sample is left (a float subtraction leaves a residue)
             S_o = np.where(N_o > 0, S - np.bincount(xs[i], ys[i], minlength=len(K)), 0.0)
         Kq = K[feat[i]]                                                               # (T_i, bins)
         num, den = Kq @ S_o, Kq @ N_o
@@ -700,9 +704,8 @@ def whiten(A):
 
 def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma=0.95, loo=True,
                     dists=None):
-    """Horizon-adaptive advantages (Eq. 3, 4, 9, 11) of the last n_new trajectories of a buffer:
-    per trajectory its rewards, its group (episode) and, for the distance kernel, its geodesic
-    distances. Returns (whitened A, G, V) for the new trajectories, one array each."""
+    """Horizon-adaptive advantages (Eq. 3, 4, 9, 11) of a buffer's last n_new trajectories, from
+    each one's rewards, group (episode) and geodesic distances: (whitened A, G, V), each a list."""
     G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]         # Eq. (3)
     feat, K = kernel_features(kernel, sigma, [len(g) for g in G], groups, dists)
     V = baseline(G, feat, K, n_new, loo)                                            # Eq. (4)
@@ -754,6 +757,9 @@ class LengthSampler:
         lengths = np.asarray(lengths)
         bins = np.where(lengths < CURATED_STEPS, lengths // width, -1)  # -1: never drawn
         self.bins = [np.flatnonzero(bins == b) for b in np.unique(bins[bins >= 0])]
+        if mode == "uniform" and not self.bins:
+            sys.exit(f"error: no demonstration is shorter than {CURATED_STEPS} steps to sample by "
+                     f"length; use more --demos or --sampling random")
 
     def __call__(self, k):
         if self.mode == "random":
@@ -794,18 +800,6 @@ def grounding_loss(seen, demos):
     return F.binary_cross_entropy_with_logits(seen, sees)
 
 
-def apply_grads(policy, opt, loss):
-    """One optimiser step on `loss` (imitation's and PPO's): the gradients summed over the ranks
-    (each rank's loss is its share of the batch's), clipped to norm 1. Returns the norm before
-    clipping."""
-    opt.zero_grad()
-    loss.backward()
-    sync_grads(policy)
-    norm = torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
-    opt.step()
-    return norm
-
-
 def il_step(policy, opt, mine, batch_steps):
     """One teacher-forced gradient step on this rank's demonstrations `mine`: one causal pass over
     each whole episode (Eq. 10 plus the grounding label). Returns the loss and the batch's padded
@@ -825,7 +819,7 @@ def il_step(policy, opt, mine, batch_steps):
 
 # ---------------------------------------------------------------- the objective (Eq. 11)
 CLIP_LOW, CLIP_HIGH = 0.2, 0.28   # the asymmetric clip [1 - eps_l, 1 + eps_h] (appendix "RL")
-DUAL_CLIP = 3.0                   # A < 0: the loss is capped at 3 |A| (verl's c; the paper: none)
+DUAL_CLIP = 3.0                   # A < 0: loss at most 3 |A| (verl's c; the paper gives no c)
 KL_BETA = 1e-3                    # beta of the KL term
 COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
 ROLLOUT_BATCH = 16                # new trajectories per update
@@ -853,8 +847,8 @@ def ppo_terms(logits, actions, logp_old, adv, ref_logp):
     ratio = torch.exp(torch.clamp(logp - logp_old, -20, 20))
     # -min(rho A, clip(rho, 1 - eps_l, 1 + eps_h) A), the objective's term as a loss to minimise
     l1 = -adv * ratio
-    l2 = -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)                   # Eq. (11)
-    pg = torch.maximum(l1, l2)
+    l2 = -adv * torch.clamp(ratio, 1 - CLIP_LOW, 1 + CLIP_HIGH)
+    pg = torch.maximum(l1, l2)                                                    # Eq. (11)
     # not in Eq. (11), from the paper's appendix: the dual clip caps a negative advantage's loss
     # at -3 A, so one action the old policy found unlikely cannot dominate the batch
     pg = torch.where(adv < 0, torch.minimum(pg, -DUAL_CLIP * adv), pg)
@@ -1019,9 +1013,10 @@ def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
     # returns take the run's gamma (the paper's 0.95; REINFORCE++'s libraries default to 1)
     loo = not (cfg.kernel == "constant" and cfg.reward == "sparse")
     est = hapo_advantages(rewards, groups, len(trajs), cfg.kernel, cfg.sigma, cfg.gamma, loo, dists)
+    A = est[0]  # est = (whitened A, G, V) of the new trajectories
     stats = []
     for _ in range(cfg.ppo_epochs):
-        stats += ppo_update(policy, ref, opt, trajs, est[0], rng.permutation(len(trajs)), gen)
+        stats += ppo_update(policy, ref, opt, trajs, A, rng.permutation(len(trajs)), gen)
     return trajs, est, stats, seconds
 
 
@@ -1066,6 +1061,7 @@ def stage_rl(cfg, device):
     save_checkpoint(ck_path, policy, opt, cfg, stage="rl", update=done, start=start)
     after = scored(policy, ck_path[:-3], cfg)
     return report_rl(cfg, before, after, meter, evals, done, t0, ck_path, metrics)
+
 
 # ========================================================================== appendix A: the world
 # Habitat's stand-in: the house, its physics, the occupancy grid and geodesic fields, the camera,
@@ -1811,7 +1807,6 @@ def pretrain_encoder(cfg, device):
     return encoder.requires_grad_(False).eval(), report
 
 
-
 # ======================================================================= appendix B: the machinery
 # What the method calls but a reader of the paper can skip: data-parallel ranks and their launcher,
 # caches and checkpoints, metrics and progress lines, evaluation seeds and the table, pictures,
@@ -1830,8 +1825,8 @@ def n_ranks():
 
 
 def my_share(items, sizes=None):
-    """This rank's share of a list: contiguous, rank 0 the first; or, given sizes, balanced: the
-    largest first, each to the rank with the least so far (no rank waits long on another)."""
+    """This rank's share of a list: contiguous, in rank order; given sizes, balanced (the largest
+    first, each to the rank with the least so far)."""
     if sizes is None:
         cut = [len(items) * r // n_ranks() for r in range(n_ranks() + 1)]
         return items[cut[rank()]:cut[rank() + 1]]
@@ -1846,8 +1841,7 @@ def my_share(items, sizes=None):
 
 
 def gather_ranks(items, everywhere=True):
-    """The ranks' lists concatenated in rank order (the inverse of my_share), on every rank or on
-    rank 0 alone (None elsewhere: for data only rank 0 writes)."""
+    """The ranks' lists concatenated in rank order, on every rank or on rank 0 alone (else None)."""
     if n_ranks() == 1:
         return items
     parts = [None] * n_ranks()
@@ -1861,19 +1855,17 @@ def gather_ranks(items, everywhere=True):
 
 
 def all_cat(x):
-    """Rows of a tensor from every rank, concatenated in rank order, and where this rank's start."""
+    """Every rank's rows of a tensor in rank order, and where this rank's start."""
     parts = gather_ranks([x.cpu()])
     return torch.cat(parts).to(x.device), sum(len(p) for p in parts[:rank()])
 
 
 def sum_ranks(x):
-    """A number summed over ranks."""
     return sum(gather_ranks([x]))
 
 
 def sync_grads(module):
-    """Sum every rank's gradients: each rank's loss is its share of the batch's sum, so the sum is
-    one process's gradient of the whole batch."""
+    """Sum the ranks' gradients: each rank's loss being its share, one process's gradient."""
     if n_ranks() == 1:
         return
     ps = [p for p in module.parameters() if p.requires_grad]
@@ -1884,7 +1876,6 @@ def sync_grads(module):
 
 
 def broadcast_weights(module):
-    """Give every rank rank 0's weights."""
     if n_ranks() == 1:
         return
     ps = list(module.parameters())
@@ -1894,9 +1885,20 @@ def broadcast_weights(module):
         p.data.copy_(v.view_as(p))
 
 
+def apply_grads(policy, opt, loss):
+    """One optimiser step on `loss` (imitation's and PPO's): the gradients summed over the ranks
+    (each rank's loss is its share of the batch's), clipped to norm 1. Returns the norm before
+    clipping."""
+    opt.zero_grad()
+    loss.backward()
+    sync_grads(policy)
+    norm = torch.nn.utils.clip_grad_norm_(policy.trainable(), 1.0)
+    opt.step()
+    return norm
+
+
 def shared(fn, items, label, unit, everywhere=True, **show):
-    """[fn(x) for x in items], each rank doing its share, put together by gather_ranks; progress
-    lines (rank 0's share) show show's metrics of the results so far."""
+    """[fn(x) for x in items], each rank doing its share; progress lines show show's metrics."""
     mine = my_share(items)
     out = []
     progress = Progress(len(mine), label, unit, per_rank=True)
@@ -1910,10 +1912,8 @@ _interrupted = False  # set by the first Ctrl-C or SIGTERM
 
 
 def _interrupt(signum, frame):
-    """Ctrl-C or SIGTERM: KeyboardInterrupt, once. A second signal (a terminal's, or `timeout`'s
-    to the process group) must not cut the saving short with a traceback and a torn temporary
-    file. The first can land where Python swallows exceptions (a finalizer: pymunk frees its
-    spaces from one), so the next progress line raises it again."""
+    """The first Ctrl-C or SIGTERM raises KeyboardInterrupt; a second must not cut the saving
+    short. One a finalizer swallows is raised again at the next progress line."""
     global _interrupted
     if _interrupted:
         return
@@ -1922,7 +1922,7 @@ def _interrupt(signum, frame):
 
 
 def quiet_swallowed_interrupts():
-    """An interrupt a finalizer swallows is raised again (_interrupt): Python need not print it."""
+    """Python need not print an interrupt a finalizer swallows: _interrupt raises it again."""
     hook = sys.unraisablehook
     sys.unraisablehook = lambda u: None if u.exc_type is KeyboardInterrupt else hook(u)
 
@@ -1943,22 +1943,17 @@ def start_rank(device, r, n, url="env://"):
 
 
 def free_port():
-    """A free localhost port for the ranks' rendezvous, below the system's ephemeral range: a rank
-    that connects before rank 0 listens retries from ephemeral source ports, and should one be
-    this very port, the socket connects to itself (a TCP self-connect) and that rank fails."""
+    """A free localhost port below the ephemeral range: a rank retrying its connection from an
+    ephemeral port could otherwise connect to itself."""
     import socket
-    try:
+    low = 32768  # where /proc does not say (not Linux): below the usual ranges too
+    with contextlib.suppress(OSError, ValueError, IndexError):
         with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
             low = int(f.read().split()[0])
-    except (OSError, ValueError, IndexError):  # not Linux: below the usual ranges too
-        low = 32768
     for port in np.random.default_rng().permutation(np.arange(max(1024, low - 8192), low)):
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", int(port)))
-            except OSError:
-                continue
-        return int(port)
+        with socket.socket() as s, contextlib.suppress(OSError):
+            s.bind(("127.0.0.1", int(port)))
+            return int(port)
     sys.exit("error: no free port on localhost for the ranks' rendezvous")
 
 
@@ -1970,14 +1965,12 @@ def _rank_main(r, n, port, device, fn, args, q):
         start_rank(device, r, n, f"tcp://127.0.0.1:{port}")
         q.put((r, True, fn(*args)))
     except SystemExit as e:        # the code's own one-line error, or an interrupted run's notice
-        if isinstance(e.code, str):
-            q.put((r, False, e.code))
-        else:
-            q.put((r, False, f"error: rank {r} exited with code {e.code}"))
+        code = e.code if isinstance(e.code, str) else f"error: rank {r} exited with code {e.code}"
+        q.put((r, False, code))
     except KeyboardInterrupt:
         q.put((r, False, "\ninterrupted"))
     except Exception as e:
-        last = str(e).strip().splitlines()[-1] if str(e).strip() else ""
+        last = (str(e).strip().splitlines() or [""])[-1]
         q.put((r, False, f"error: rank {r} failed: {type(e).__name__}: {last}"))
     finally:
         if tdist.is_initialized():
@@ -1985,48 +1978,39 @@ def _rank_main(r, n, port, device, fn, args, q):
 
 
 def launch(fn, n, *args, device=torch.device("cpu")):
-    """fn(*args) on n local processes joined by torch.distributed, each with its share of the cores;
-    returns every rank's result. A rank that fails ends them all with one line (exit 1), never a
-    hang; on Ctrl-C every rank saves what it has before the run ends.
-
-    A hand-written loop, not torch.multiprocessing.start_processes: that drops fn's return value
-    (no rank's result comes back), reports a failing rank as a ProcessRaisedException carrying
-    the child's whole traceback, not one line, and leaves Ctrl-C to the terminal's SIGINT, which
-    reaches each rank at its own moment with nothing to bound the wait for one stuck in a
-    collective another has left. Here Ctrl-C is passed on once (SIGTERM), every rank gets 30 s
-    to save, and what is left is killed."""
+    """fn(*args) on n local ranks: every rank's result, or the first failure's line (exit 1).
+    Not torch.multiprocessing: it drops results, reports whole tracebacks and bounds no rank's
+    saving on Ctrl-C (here passed on once as SIGTERM, 30 s to save, then killed)."""
     import multiprocessing
     port = free_port()
     ctx = multiprocessing.get_context("spawn")
     q = ctx.SimpleQueue()
-    done = {}
-    failed = []
     procs = [ctx.Process(target=_rank_main, args=(r, n, port, device, fn, args, q))
              for r in range(n)]
     for p in procs:
         p.start()
+    done = {}  # rank: (ok, its result or its one-line error); each rank sends one
 
-    def drain():  # every rank sends one message: (rank, ok, its result or its one-line error)
+    def failures():  # in the order they came: the first is the cause, the rest its echoes
         while not q.empty():
             r, ok, value = q.get()
             done[r] = (ok, value)
-        # failures in the order they came: the first is the cause, the rest (a peer gone from a
-        # collective) its echoes
         return [(r, v) for r, (ok, v) in done.items() if not ok]
+    failed = []
     try:
         while len(done) < n and not failed:
-            failed = drain()
+            failed = failures()
             dead = [r for r, p in enumerate(procs) if p.exitcode not in (None, 0) and r not in done]
             if dead and q.empty() and not failed:  # killed without a word (out of memory, a signal)
                 code = procs[dead[0]].exitcode
                 failed = [(dead[0], f"error: rank {dead[0]} died (exit code {code})")]
             time.sleep(0.02)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: pass it on, and let each rank save what it has
+    except KeyboardInterrupt:
         for p in procs:
             p.terminate()
         for p in procs:
             p.join(30)
-        failed = sorted(drain()) or [(0, "\ninterrupted")]  # rank 0's notice: it saved
+        failed = sorted(failures()) or [(0, "\ninterrupted")]  # rank 0's notice: it saved
     for p in procs:  # after a failure the rest stop at once: checkpoints are whole or not written
         if failed:
             p.kill()
@@ -2037,9 +2021,9 @@ def launch(fn, n, *args, device=torch.device("cpu")):
 
 
 # ---------------------------------------------------------------- caches and checkpoints
-# What a cache depends on, named explicitly: the code it runs (functions and classes, hashed by
-# their source) and the module constants it reads (by name, hashed by value), plus its settings.
-# Moving or renaming a section changes no key; editing anything listed makes the cache anew.
+# A cache's key hashes what it depends on, named explicitly: the source of the code it runs, the
+# values of the module constants it reads (by name), and its settings. Moving or renaming a section
+# changes no key; editing anything listed makes the cache anew.
 WORLD_CODE = (Obj, House, make_house, _place, surface_distance, Grid, goal_fields, Body, shade,
               render)
 WORLD_CONSTANTS = ("ACTIONS", "STEP_M", "TURN_DEG", "AGENT_R", "CAM_H", "HFOV_DEG", "SUCCESS_M",
@@ -2049,16 +2033,10 @@ WORLD_CONSTANTS = ("ACTIONS", "STEP_M", "TURN_DEG", "AGENT_R", "CAM_H", "HFOV_DE
                    "WALLS", "OBJS", "AGENT", "_OFF", "IMG_H", "IMG_W", "FOCAL", "COL_ANGLES",
                    "CEILING", "FLOOR", "_BACKGROUND", "PALETTE", "HEIGHTS", "_RAYS", "_EDGES",
                    "_BOTH")
-
-
-@lru_cache(maxsize=None)
-def _source(obj):  # inspect parses the whole file to find a class: once per object is enough
-    return inspect.getsource(obj)
+_source = lru_cache(maxsize=None)(inspect.getsource)  # it parses the whole file to find a class
 
 
 def cache_key(code, constants, *settings):
-    """A short hash of the source of `code`, the values of the module constants named in
-    `constants` and of settings."""
     h = hashlib.sha1(repr(settings).encode())
     for obj in code:
         h.update(_source(obj).encode())
@@ -2070,7 +2048,6 @@ def cache_key(code, constants, *settings):
 
 
 def demos_key(cfg):
-    """The demonstrations depend on the world, the episodes, the demonstrator and the format."""
     code = WORLD_CODE + (episode, greedy_action, NavEnv, Demonstrator, demonstrate, make_demos,
                          cached_demos)
     constants = WORLD_CONSTANTS + ("CHECK_P", "CHECK_M", "CHECKS", "TRAIN_SEEDS", "DEMO_ARRAYS")
@@ -2078,7 +2055,6 @@ def demos_key(cfg):
 
 
 def encoder_key(cfg):
-    """The pretrained encoder depends on the world's views, their labels and its training."""
     code = WORLD_CODE + (Encoder, strip_labels, random_views, encoder_loss, pretrain_encoder)
     constants = WORLD_CONSTANTS + ("FEAT", "LABELS", "WHAT", "WALL", "DEPTH", "PRETRAIN_SEEDS",
                                    "VIEWS_PER_HOUSE")
@@ -2100,8 +2076,7 @@ def make_demos(cfg):
 
 
 def cached_demos(path, make):
-    """The demonstrations cached at path, else make() them: rank 0 receives them all and writes
-    the cache, which the other ranks then read."""
+    """The demonstrations cached at path, else make() them (rank 0 writes the cache)."""
     def load():
         z = np.load(path)
         ends = np.cumsum(z["lengths"])
@@ -2116,7 +2091,7 @@ def cached_demos(path, make):
     except Exception as e:  # a torn or foreign file: make it again
         print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
     demos = make()
-    if rank() == 0:  # which writes the cache the other ranks then read
+    if rank() == 0:
         lengths = np.array([len(d["actions"]) for d in demos])
         cats = np.array([d["cat"] for d in demos])
         steps = {k: np.concatenate([d[k] for d in demos]) for k in DEMO_ARRAYS}
@@ -2125,20 +2100,17 @@ def cached_demos(path, make):
               f"{lengths.mean():.0f} steps on average; cached in {path}")
     if n_ranks() > 1:
         tdist.barrier()
-    if rank():
-        return load()
-    return [dict({k: d[k] for k in DEMO_ARRAYS}, cat=d["cat"]) for d in demos]
+    return load()  # on rank 0 too: the demonstrations in one form, made or read
 
 
 def load_encoder(path, encoder, device):
-    """Load the pretrained encoder cached at path into `encoder` and return its report; None if
-    there is none (or it is torn or foreign: then it is made again)."""
+    """Load the encoder cached at path and return its report; None if absent, torn or foreign."""
     if not os.path.exists(path):
         return None
     try:
         ck = torch.load(path, map_location=device, weights_only=True)
         encoder.load_state_dict(ck["encoder"])
-    except Exception as e:  # a torn or foreign file: make it again
+    except Exception as e:
         print(f"encoder cache {path} unreadable ({type(e).__name__}); pretraining again")
         return None
     print(f"loaded the pretrained encoder from {path} (held-out object accuracy "
@@ -2154,8 +2126,7 @@ def save_encoder(path, encoder, report):
 
 
 def save_atomic(path, write):
-    """Write through a temporary file and rename: an interrupted run never leaves a torn file.
-    Rank 0 alone writes."""
+    """Rank 0 writes through a temporary file and renames it: a killed run leaves no torn file."""
     if rank():
         return
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
@@ -2166,8 +2137,7 @@ def save_atomic(path, write):
 
 
 def digest(state):
-    """A fingerprint of weights (a state dict): the frozen encoder must be the one the policy
-    learned on, an evaluation record the checkpoint's it was made of."""
+    """A fingerprint of a state dict's weights."""
     data = b"".join(t.cpu().numpy().tobytes() for t in state.values())
     return hashlib.sha1(data).hexdigest()[:16]
 
@@ -2180,14 +2150,12 @@ def save_checkpoint(path, policy, opt, cfg, **extra):
 
 
 def save_interrupted(path, policy, opt, cfg, unit, done, **extra):
-    """A stage cut off by Ctrl-C or SIGTERM: save the `done` steps or updates, marked
-    interrupted, and end the run with one line."""
+    """Save the `done` steps or updates of a stage cut off, marked interrupted, and end the run."""
     save_checkpoint(path, policy, opt, cfg, **{unit: done}, interrupted=True, **extra)
     sys.exit(f"\ninterrupted at {unit} {done}: checkpoint saved to {path}")
 
 
 def make_command(path):
-    """What makes the checkpoint at path anew: --stage sft for an sft.pt, else its RL run."""
     out = os.path.dirname(path) or "."
     if os.path.basename(path) == "sft.pt":
         return f"python longnav.py --stage sft --out {out}"
@@ -2195,8 +2163,8 @@ def make_command(path):
 
 
 def start_notes(path, ck, cfg):
-    """One line each where a stage goes on from a checkpoint that is not what it expects: one an
-    interrupted run left, or one trained at another --delta (allowed: the bench sweeps it)."""
+    """A note where a stage starts from a checkpoint an interrupted run left, or one trained at
+    another --delta (allowed: the bench sweeps it)."""
     if ck.get("interrupted"):
         unit = "step" if ck.get("stage") == "sft" else "update"
         print(f"note: {path} is from an interrupted run; its weights hold {unit} {ck.get(unit)}")
@@ -2206,7 +2174,7 @@ def start_notes(path, ck, cfg):
 
 
 def load_checkpoint(path, device, make_with):
-    """(policy, checkpoint dict); a missing or corrupt file is one clear error line."""
+    """(policy, checkpoint dict); a missing, corrupt or mismatched file is one error line."""
     if not os.path.exists(path):
         sys.exit(f"error: no checkpoint at {path}; make it with: {make_with}")
     try:
@@ -2267,26 +2235,23 @@ def finish(stage, summary, metrics_path=None):
 
 
 def table(rows):
-    """Print rows of (name, summary) in the shape of the paper's Table (multi-turn)."""
+    """Print rows of (name, summary) in the shape of the paper's multi-turn table."""
     n = rows[0][1]
-    last = EVAL_SEEDS + n['episodes'] - 1
-    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{last}), SR / SPL in %:")
-    lines = [f"{'':<22}{'Overall':>14}{'<50':>14}{'50-200':>14}{'>200':>14}",
-             f"{'':<22}" + "      SR   SPL" * 4]
+    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + n['episodes'] - 1}), "
+          "SR / SPL in %:")
+    print(f"{'':<22}{'Overall':>14}{'<50':>14}{'50-200':>14}{'>200':>14}")
+    print(f"{'':<22}" + "      SR   SPL" * 4)
     for name, m in rows:
         cells = [m] + [m["bins"][b] for b in BINS]
-        lines.append(f"{name:<22}" + "".join(f"  {c['sr']:6.1f}{c['spl']:6.1f}" for c in cells))
+        print(f"{name:<22}" + "".join(f"  {c['sr']:6.1f}{c['spl']:6.1f}" for c in cells))
     cells = [n] + [n["bins"][b] for b in BINS]
-    lines.append(f"{'episodes':<22}" + "".join(f"{c['episodes']:>14}" for c in cells))
-    print("\n".join(lines))
+    print(f"{'episodes':<22}" + "".join(f"{c['episodes']:>14}" for c in cells))
 
 
 @torch.no_grad()
 def instruction_check(policy, cfg, n):
-    """Does the policy read its instruction? On n demonstrations in houses used neither for
-    training nor for evaluation: the mean p(STOP) at the demonstrator's STOP steps with the right
-    goal, and with each of the five wrong ones. A grounded policy seldom stops beside an object it
-    was not asked for; one that learned "stop close to something" scores both alike."""
+    """Does the policy read its goal? The mean p(STOP) at the STOP steps of n demonstrations in
+    unseen houses under the right goal, and under the wrong ones (far lower if it reads it)."""
     demos = [demonstrate(CHECK_SEEDS + i) for i in range(n)]
     demos = attach_features(policy, demos, cfg.delta)
     stops = np.concatenate([d["actions"] for d in demos]) == STOP
@@ -2330,27 +2295,23 @@ def value_error(G, V):
 
 
 def correlation(G, feature):
-    """Pearson correlation of the returns G with a step feature, over all steps of trajectories
-    (the paper's case for the timestep feature: elapsed steps 0.24, distance to the goal 0.09)."""
+    """Pearson correlation of the returns G with a step feature over all steps (Tab. Feature)."""
     g = np.concatenate(G)
     f = np.concatenate(feature).astype(float)
     return float(np.corrcoef(g, f)[0, 1]) if g.std() > 0 and f.std() > 0 else 0.0
 
 
 class RLMeter:
-    """What an RL run measures beside training, on the same buffers: every kernel's value error
-    (so kernels compare without run-to-run noise; the trained kernel's with the run's own
-    estimator, the others with HAPO's), and the returns' correlation with the steps taken and
-    with the goal's distance."""
+    """What an RL run measures on its buffers beside training: every kernel's value error (so that
+    kernels compare without run-to-run noise) and the returns' correlations with step features."""
 
     def __init__(self, cfg):
         self.cfg = cfg
-        self.ve = {k: {b: [0.0, 0] for b in VE_RANGES} for k in KERNELS}
-        self.corr = {"timestep": [], "distance": []}  # by the feature: steps taken t, distance d
+        self.ve = {k: {b: [0.0, 0] for b in VE_RANGES} for k in KERNELS}  # sums and counts
+        self.corr = {"timestep": [], "distance": []}
 
     def record(self, u, buffer, trajs, trained, stats, seconds, t_rollout):
-        """The update's metrics record; adds its value errors to the run's sums. trained: the
-        training kernel's (A, G, V) from rl_update, reused rather than computed again."""
+        """The update's metrics record; trained: the training kernel's (A, G, V) from rl_update."""
         cfg = self.cfg
         rewards, groups, dists = zip(*buffer)
         est = {cfg.kernel: trained}
@@ -2358,11 +2319,10 @@ class RLMeter:
             if k != cfg.kernel:
                 est[k] = hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma,
                                          dists=dists)
-        ve_u = {k: value_error(*est[k][1:]) for k in KERNELS}
-        ve_mean = {k: {b: float(e.mean()) if len(e) else None for b, e in v.items()}
-                   for k, v in ve_u.items()}
+        ve_by_kernel = {k: {} for k in KERNELS}
         for k in KERNELS:
-            for b, e in ve_u[k].items():                              # running sums and counts
+            for b, e in value_error(*est[k][1:]).items():
+                ve_by_kernel[k][b] = float(e.mean()) if len(e) else None
                 self.ve[k][b][0] += e.sum()
                 self.ve[k][b][1] += len(e)
         G = est[cfg.kernel][1]
@@ -2370,21 +2330,21 @@ class RLMeter:
         corr_d = correlation(G, [t["dist"][:-1] for t in trajs])
         self.corr["timestep"].append(corr_t)
         self.corr["distance"].append(corr_d)
-        ve = {"ve" + ("" if b == "all" else "_" + b): x for b, x in ve_mean[cfg.kernel].items()}
+        mine = ve_by_kernel[cfg.kernel]
+        ve = {"ve" + ("" if b == "all" else "_" + b): x for b, x in mine.items()}
         return dict(update=u, episodes=u * ROLLOUT_BATCH,
                     sr=100 * float(np.mean([t["success"] for t in trajs])),
                     ret=float(np.mean([t["rewards"].sum() for t in trajs])),
                     steps=float(np.mean([len(t["actions"]) for t in trajs])),
                     seconds=round(seconds, 2), rollout_share=round(t_rollout / seconds, 3),
-                    corr_t=corr_t, corr_d=corr_d, **ve, ve_by_kernel=ve_mean,
+                    corr_t=corr_t, corr_d=corr_d, **ve, ve_by_kernel=ve_by_kernel,
                     **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
 
     def correlations(self):
-        """The run's mean of the updates' correlations, by the feature."""
         return {f: float(np.mean(c)) for f, c in self.corr.items()}
 
     def value_errors(self):
-        """The run's value error of each kernel: its sums over every update's steps."""
+        """Each kernel's value error over every update's steps."""
         return {k: {b: float(s / n) if n else None for b, (s, n) in v.items()}
                 for k, v in self.ve.items()}
 
@@ -2435,24 +2395,21 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
 
 
 # ---------------------------------------------------------------- evaluation seeds and the table
-# One evaluation's SR moves by about 3 points with its sampling seed alone, and one RL run by more
-# with its training seed: a checkpoint is scored over evaluation seeds 0..N-1, and each RL row of
-# the paper's table is trained over several training seeds, all from the one SFT checkpoint.
-# The RL rows, (kernel, reward): first the two the headline compares, sigma = 30 and sigma = inf,
-# then REINFORCE++, the per-trajectory kernel and the distance feature.
+# One evaluation's SR moves with its sampling seed, one RL run's more with its training seed: a
+# checkpoint is scored over evaluation seeds 0..N-1, and each RL row of the paper's table is
+# trained over several training seeds, all from the one SFT checkpoint.
+# The RL rows, (kernel, reward): the headline's two first (sigma = 30 and sigma = inf).
 TABLE_RUNS = (("timestep", "dense"), ("constant", "dense"), ("constant", "sparse"),
               ("trajectory", "dense"), ("distance", "dense"))
-# The paired comparisons the paper's claims make, as (kernel, reward) rows: RL beats imitation,
-# sparse RL does not, dense rewards beat sparse ones (sigma = inf against REINFORCE++: one baseline
-# for all, REINFORCE++'s without leave-one-out), and the timestep kernel beats sigma = inf, the
-# per-trajectory kernel and the distance feature.
+# The paired comparisons of the paper's claims: RL beats imitation, sparse RL does not, dense
+# rewards beat sparse ones, and the timestep kernel beats sigma = inf, per-traj and distance.
 TABLE_PAIRS = ((("timestep", "dense"), "SFT"), (("constant", "sparse"), "SFT"),
                (("constant", "dense"), ("constant", "sparse")),
                (("timestep", "dense"), ("constant", "dense")),
                (("timestep", "dense"), ("trajectory", "dense")),
                (("timestep", "dense"), ("distance", "dense")))
-# Options that say how a run runs, not what it trains (evaluation and ranks leave the weights as
-# they are: sampling is keyed by episode, and the ranks' summed gradients are one process's).
+# Options that say how a run runs, not what it trains (sampling is keyed by episode, and the ranks'
+# summed gradients are one process's).
 NOT_TRAINING = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every", "checkpoint",
                 "eval_seeds", "train_seeds")
 
@@ -2472,23 +2429,17 @@ def evaluate(policy, cfg, label):
 
 
 def mean_and_std(summaries):
-    """The mean and the standard deviation (n - 1; 0 for one) of summarize's figures, field by
-    field."""
-    def each(ms, stat):  # stat of every number in summarize's nested dicts
+    """The mean and standard deviation (n - 1; 0 for one) of summaries' figures, field by field."""
+    def each(ms, stat):
         return {k: each([m[k] for m in ms], stat) if isinstance(ms[0][k], dict)
                 else stat([m[k] for m in ms]) for k in ms[0]}
-
-    def std(x):
-        return float(np.std(x, ddof=1)) if len(x) > 1 else 0.0
-    return each(summaries, lambda x: float(np.mean(x))), each(summaries, std)
+    mean = each(summaries, lambda x: float(np.mean(x)))
+    return mean, each(summaries, lambda x: float(np.std(x, ddof=1)) if len(x) > 1 else 0.0)
 
 
 def recorded_eval(policy, stem, cfg, seeds=None):
-    """policy's held-out table under evaluation seeds `seeds` (default 0..eval_seeds-1): each
-    seed's summary, their mean and spread, and each episode's success, SPL and steps (for paired
-    comparisons). Recorded in stem.eval.json seed by seed: a seed these weights (and model dims)
-    were already scored under, on the same episodes at the same delta, is read back, not redone.
-    Like a checkpoint, a record does not know the code that made it."""
+    """policy's held-out tables under evaluation seeds (default 0..eval_seeds-1), their mean and
+    spread, per-episode figures; a seed stem.eval.json holds for these weights is read back."""
     seeds = list(range(cfg.eval_seeds)) if seeds is None else seeds
     path = stem + ".eval.json"
     identity = dict(weights=digest(policy.state_dict()), dims=policy.dims,
@@ -2525,8 +2476,7 @@ def recorded_eval(policy, stem, cfg, seeds=None):
 
 
 def scored(policy, stem, cfg):
-    """The held-out table under the run's own seed, recorded in stem.eval.json: --stage eval and
-    --stage table read it back instead of rolling it out again."""
+    """The held-out table under the run's own seed, recorded for --stage eval and table."""
     return recorded_eval(policy, stem, cfg, [cfg.seed])["seeds"][0]
 
 
@@ -2553,8 +2503,7 @@ def stage_eval(cfg, device):
 
 
 def run_is_complete(path, cfg, start):
-    """Does path hold the whole run cfg asks for: every update, not interrupted, begun from the
-    weights whose digest is start, with the same training options?"""
+    """Is path the whole run cfg asks for: every update, its options, begun from digest start?"""
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # absent, torn or foreign: train it
@@ -2566,8 +2515,7 @@ def run_is_complete(path, cfg, start):
 
 
 def run_summary(stem):
-    """The summary line of the RL run whose metrics are stem.jsonl (its wall time, every kernel's
-    value error, the returns' correlations), else None."""
+    """The summary line ending the RL run's metrics stem.jsonl, else None."""
     with contextlib.suppress(OSError, ValueError, IndexError, AttributeError):
         with open(stem + ".jsonl") as f:
             last = json.loads(f.readlines()[-1])
@@ -2577,10 +2525,8 @@ def run_summary(stem):
 
 
 def paired_difference(a, b, rng, n=2000):
-    """The mean of a - b and a bootstrap 95 % interval. a, b: (training seeds, evaluation seeds,
-    episodes) of two rows, paired: the same training seed (the same training episodes), sampling
-    seed and episode. Each resample draws training seeds, then evaluation seeds, then episodes,
-    alike for both rows."""
+    """The mean of a - b, (training seeds, evaluation seeds, episodes) paired cell by cell, and a
+    bootstrap 95 % interval resampling seeds, seeds, then episodes, alike for both."""
     d = np.asarray(a, float) - np.asarray(b, float)
     K, S, E = d.shape
 
@@ -2594,44 +2540,42 @@ def paired_difference(a, b, rng, n=2000):
 
 
 def table_markdown(rows, paired, cfg):
-    """The paper's multi-turn table as Markdown: per row mean +- standard deviation over its
-    training seeds of each run's mean over the evaluation seeds (a row of one run: over its
-    evaluation seeds, as the "+- over" column says), then the paired differences and Tab.
-    Horizon."""
+    """The paper's multi-turn table, the paired differences and Tab. Horizon, as Markdown."""
+    def md(*cells):
+        return "| " + " | ".join(map(str, cells)) + " |"
+
     def cell(m, s, key):
         return f"{m[key]:.1f} ± {s[key]:.1f}"
+    head = ("row", "runs", "± over", "SR", "SPL", "<50 SR / SPL", "50-200 SR / SPL",
+            ">200 SR / SPL", "run min")
     lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}), "
              f"evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± standard "
-             f"deviation.", "",
-             "| row | runs | ± over | SR | SPL | <50 SR / SPL | 50-200 SR / SPL | >200 SR / SPL "
-             "| run min |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"deviation.", "", md(*head), md(*["---"] * len(head))]
     for label, r in rows.items():
         m, s = r["mean"], r["std"]
         over = "training seeds" if r["runs"] > 1 else "evaluation seeds"
         bins = [f"{cell(m['bins'][b], s['bins'][b], 'sr')} / "
                 f"{cell(m['bins'][b], s['bins'][b], 'spl')}" for b in BINS]
         minutes = f"{np.mean(r['seconds']) / 60:.1f}" if r["seconds"] else "-"
-        lines.append(f"| {label} | {r['runs']} | {over} | {cell(m, s, 'sr')} | "
-                     f"{cell(m, s, 'spl')} | " + " | ".join(bins) + f" | {minutes} |")
+        lines.append(md(label, r["runs"], over, cell(m, s, "sr"), cell(m, s, "spl"), *bins,
+                        minutes))
+    head = ("comparison", "paired runs", "SR", "SPL", "SR >200")
     lines += ["", "run min: the wall time of the row's `--stage rl` runs (their two evaluations "
-              "included), in minutes."]
-    lines += ["", "Paired differences (points; bootstrap 95 % interval over training seeds, "
-              "evaluation seeds and episodes):", "",
-              "| comparison | paired runs | SR | SPL | SR >200 |",
-              "| --- | --- | --- | --- | --- |"]
+              "included), in minutes.", "",
+              "Paired differences (points; bootstrap 95 % interval over training seeds, "
+              "evaluation seeds and episodes):", "", md(*head), md(*["---"] * len(head))]
     for name, p in paired.items():
-        cells = [f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]" if p[k] else "-"
-                 for k in ("sr", "spl", "sr>200")]
-        lines.append(f"| {name} | {p['runs']} | " + " | ".join(cells) + " |")
+        lines.append(md(name, p["runs"], *(f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]"
+                                           if p[k] else "-" for k in ("sr", "spl", "sr>200"))))
     kernels = " / ".join(kernel_name(k, cfg.sigma) for k in KERNELS)
+    head = ("row", "runs", f"all steps: {kernels}", "t < 200 (the same order)", "t >= 200",
+            "corr(G, t) / corr(G, d)")
     lines += ["", "Tab. Horizon and Tab. Feature: the value error |G - V| of every kernel's "
               "baseline, all computed on the row's own buffers at every update (the trained "
               "kernel's with the run's own estimator, REINFORCE++'s without leave-one-out, the "
               "others with HAPO's; the smallest in bold), and the returns' correlation with the "
               "steps taken and with the goal's distance; the mean over the row's runs. Sparse "
-              "rows' returns are on another scale.", "",
-              f"| row | runs | all steps: {kernels} | t < 200 (the same order) | t >= 200 "
-              "| corr(G, t) / corr(G, d) |", "| --- | --- | --- | --- | --- | --- |"]
+              "rows' returns are on another scale.", "", md(*head), md(*["---"] * len(head))]
     for label, r in rows.items():
         if r["value_error"] is None:  # no RL run: no buffers
             continue
@@ -2643,46 +2587,34 @@ def table_markdown(rows, paired, cfg):
                                      for k in KERNELS))
         corr = " / ".join("-" if r["correlation"][f] is None else f"{r['correlation'][f]:+.3f}"
                           for f in GAUSSIAN)
-        lines.append(f"| {label} | {r['runs']} | " + " | ".join(groups) + f" | {corr} |")
+        lines.append(md(label, r["runs"], *groups, corr))
     return "\n".join(lines) + "\n"
 
 
-def per_episode(records, column, pick):
-    """One row's per-episode figures (success or spl) as (runs, evaluation seeds, episodes), the
-    episodes `pick` selects."""
-    return np.array([[ep[column] for ep in r["per_episode"]] for r in records])[..., pick]
-
-
-def mean_known(xs):
-    """The mean of the xs that are not None, else None."""
-    known = [x for x in xs if x is not None]
-    return float(np.mean(known)) if known else None
-
-
 def table_figures(records, summaries, cfg):
-    """Each row's mean and spread over its runs (one run: over its evaluation seeds); an RL row's
-    runs' wall times and the mean over them of their value errors and correlations (their summary
-    lines); and the paired differences of TABLE_PAIRS, on the training seeds both rows have
-    (records hold a row's runs in training seed order; SFT is the one start of every run)."""
+    """Each row's figures over its runs (one run: over its evaluation seeds) and summary lines,
+    and TABLE_PAIRS' differences over the training seeds both rows have (SFT: every run's)."""
+    def mean_known(xs):
+        known = [x for x in xs if x is not None]
+        return float(np.mean(known)) if known else None
     rows = {}
     for label, recs in records.items():
+        mean, std = recs[0]["mean"], recs[0]["std"]
         if len(recs) > 1:
             mean, std = mean_and_std([r["mean"] for r in recs])
-        else:
-            mean, std = recs[0]["mean"], recs[0]["std"]
         done = [x for x in summaries.get(label, []) if x is not None]
         ve = corr = None
         if label in summaries:  # an RL row (not No Training, SFT)
             ve = {k: {b: mean_known([x["value_error_by_kernel"][k][b] for x in done])
                       for b in VE_RANGES} for k in KERNELS}
             corr = {f: mean_known([x["return_correlation"][f] for x in done]) for f in GAUSSIAN}
-        rows[label] = dict(mean=mean, std=std, runs=len(recs),
-                           seconds=[x["seconds"] for x in done], value_error=ve,
-                           correlation=corr)
+        rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=[x["seconds"] for x in done],
+                           value_error=ve, correlation=corr)
 
     def name(row):
-        return row if row == "SFT" else row_label(
-            dataclasses.replace(cfg, kernel=row[0], reward=row[1]))
+        if row == "SFT":
+            return row
+        return row_label(dataclasses.replace(cfg, kernel=row[0], reward=row[1]))
     paired = {}
     for a, b in TABLE_PAIRS:
         ours, theirs = records.get(name(a), []), records.get(name(b), [])
@@ -2697,20 +2629,18 @@ def table_figures(records, summaries, cfg):
         far = np.array(ours[0]["oracle"]) > 200
         p = dict(runs=n)
         for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
-                                 ("sr>200", "success", far)):
-            x = per_episode(ours[:n], column, pick)
-            y = per_episode(theirs[:n], column, pick)
+                                  ("sr>200", "success", far)):
+            # (runs, evaluation seeds, episodes) of each row, the episodes pick selects
+            x, y = (np.array([[ep[column] for ep in r["per_episode"]] for r in rs[:n]])[..., pick]
+                    for rs in (ours, theirs))
             p[key] = [100 * d for d in paired_difference(x, y, rng)] if x.size else None
         paired[comparison] = p
     return rows, paired
 
 
 def stage_table(cfg, device):
-    """The paper's multi-turn Table III from the run folder's sft.pt: No Training, SFT, and each
-    RL row trained over training seeds 0..train_seeds-1, every checkpoint scored over evaluation
-    seeds 0..eval_seeds-1. Resumable: a run whose checkpoint and evaluation exist is not redone
-    (a run cut off midway is trained anew), so the table builds over several invocations; table.md
-    holds the runs done so far after each one."""
+    """The paper's Table III from the run folder's sft.pt, RL rows over training seeds; resumable
+    run by run (a whole run is not redone), table.md holding the runs done so far."""
     t0 = time.time()
     sft_path = os.path.join(cfg.out, "sft.pt")
     path = os.path.join(cfg.out, "table.md")
@@ -2727,8 +2657,7 @@ def stage_table(cfg, device):
         sys.exit(f"error: the untrained policy {sft_path} began from cannot be rebuilt (made by "
                  f"other code or options); make it anew: {make_sft}")
     start = digest(sft.state_dict())                  # where every RL run begins
-    untrained_stem = os.path.join(cfg.out, "untrained")
-    records = {"No Training": [recorded_eval(untrained, untrained_stem, cfg)],
+    records = {"No Training": [recorded_eval(untrained, os.path.join(cfg.out, "untrained"), cfg)],
                "SFT": [recorded_eval(sft, sft_path[:-3], cfg)]}
     summaries = {}  # each RL row's runs' summary lines, from their metrics files
 
@@ -2749,8 +2678,8 @@ def stage_table(cfg, device):
             stage_rl(c, device)  # a run without its summary line was cut off in its evaluation
             summary = run_summary(stem)
         summaries.setdefault(row_label(c), []).append(summary)
-        policy = load_checkpoint(stem + ".pt", device, f"python longnav.py --stage table --out "
-                                                       f"{cfg.out}")[0]
+        remake = f"python longnav.py --stage table --out {cfg.out}"
+        policy = load_checkpoint(stem + ".pt", device, remake)[0]
         records.setdefault(row_label(c), []).append(recorded_eval(policy, stem, cfg))
         rows, paired, md = write()
     print("\n" + md + f"table: {path}")
@@ -2817,9 +2746,8 @@ def draw_text(img, x, y, text, colour=(0, 0, 0), s=2):
 
 
 def plot(title, series, xlabel, w=420, h=300):
-    """One panel: series of (label, xs, ys, marker) as lines, or squares in the colour of the line
-    before (marker), axes spanning the data's range exactly, its ends and middle as ticks, a
-    legend."""
+    """One panel: series of (label, xs, ys, marker), lines or (marker) squares in the colour of the
+    line before; axes spanning the data exactly, ticks at their ends and middle; a legend."""
     img = np.full((h, w, 3), 255, np.uint8)
     x0, x1, y0, y1 = 56, w - 12, 30, h - 34                    # the plot box, in pixels
     xs = np.concatenate([s[1] for s in series]).astype(float)
@@ -2865,8 +2793,7 @@ def plot(title, series, xlabel, w=420, h=300):
 
 
 def binned(xs, ys, k):
-    """Means of consecutive blocks of k points (the last may be shorter): a readable curve of noisy
-    data."""
+    """Means of consecutive blocks of k points (the last may be shorter)."""
     cut = np.arange(0, len(xs), k)
     n = np.diff(np.r_[cut, len(xs)])
     return np.add.reduceat(xs, cut) / n, np.add.reduceat(ys, cut) / n
@@ -2885,10 +2812,8 @@ def learning_curves(out):
 
     def arr(recs, key):
         return np.array([r[key] for r in recs], float)
+    panels, sr, ve = [], [], []
     steps = [r for r in read("sft.jsonl") if "step" in r]
-    panels = []
-    sr = []
-    ve = []
     if steps:
         loss = binned(arr(steps, "step"), arr(steps, "loss"), 50)
         panels.append(plot("imitation loss", [("loss", *loss, False)], "step"))
@@ -2921,8 +2846,7 @@ def learning_curves(out):
 
 
 def walk(seed, actions):
-    """Replay actions in episode seed: the frames seen before each action and the positions
-    walked."""
+    """Replay actions in episode seed: the frames seen before each action, the positions walked."""
     env = NavEnv()
     obs, _ = env.reset(seed)
     frames = [obs["rgb"]]
@@ -2945,28 +2869,27 @@ def tile(frames, k=16, per_row=4):
 
 
 def stage_show(cfg, device):
-    """Pictures of episode cfg.seed: the map with the demonstrator's walk and, when the run folder
-    holds a checkpoint (the newest RL one, else sft.pt), the trained policy's beside it; what each
-    saw; and the learning curves of the folder's metrics."""
+    """Pictures of episode cfg.seed: the demonstrator's walk, and beside it the newest checkpoint's
+    where there is one; what each saw; the run folder's learning curves."""
     d = demonstrate(cfg.seed)
     h, _, category, *_ = episode(cfg.seed)
-    maps = [draw_map(h, d["path"], category)]
-    strips = [d["frames"]]
-    walkers = ["demonstrator"]
     print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house "
           f"({', '.join(h.types)}); oracle horizon {d['oracle']} ({horizon_bin(d['oracle'])})")
     print(f"demonstrator: {'success' if d['success'] else 'failure'} in {len(d['actions'])} "
           f"steps, SPL {d['spl']:.2f}")
-    ck = newest_checkpoint(cfg.out)
     summary = dict(seed=cfg.seed, category=category, success=d["success"],
                    steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
+    maps = [draw_map(h, d["path"], category)]
+    walkers = ["demonstrator"]
+    views = {"views": d["frames"]}  # the summary's key: the frames seen
+    ck = newest_checkpoint(cfg.out)
     if os.path.exists(ck):
         policy = load_checkpoint(ck, device, make_command(ck))[0]
         ep = rollout(policy, [cfg.seed], [(cfg.seed, cfg.seed)], EVAL_STEPS, cfg.delta, rows=1)[0]
         frames, path = walk(cfg.seed, ep["actions"])
         maps.append(draw_map(h, path, category))
         walkers.append(os.path.basename(ck))
-        strips.append(np.stack(frames))
+        views["policy_views"] = np.stack(frames)
         print(f"policy {ck}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps, "
               f"SPL {ep['spl']:.2f}")
         summary.update(policy=ck, policy_success=bool(ep["success"]),
@@ -2974,14 +2897,13 @@ def stage_show(cfg, device):
     gap = np.full((maps[0].shape[0], 12, 3), 255, np.uint8)
     summary["map"] = os.path.join(cfg.out, f"show-{cfg.seed}-map.png")
     write_png(summary["map"], np.concatenate(sum([[m, gap] for m in maps], [])[:-1], 1))
-    for name, frames in zip(walkers, strips):
-        key = "views" if name == "demonstrator" else "policy_views"
+    for key, frames in views.items():
         summary[key] = os.path.join(cfg.out, f"show-{cfg.seed}-{key.replace('_', '-')}.png")
         write_png(summary[key], tile(frames))
     summary["curves"] = learning_curves(cfg.out)
     print(f"top-down map ({' | '.join(walkers)}): {summary['map']}")
-    views = [summary[k] for k in ("views", "policy_views") if k in summary]
-    print("what they saw (16 frames, left to right, top to bottom): " + ", ".join(views))
+    print("what they saw (16 frames, left to right, top to bottom): "
+          + ", ".join(summary[k] for k in views))
     if summary["curves"]:
         print(f"learning curves: {summary['curves']}")
     return finish("show", summary)
@@ -2989,6 +2911,8 @@ def stage_show(cfg, device):
 
 # ---------------------------------------------------------------- the bench
 def stage_bench(cfg, device):
+    """Environment steps per second, per-step policy latency with and without the KV cache,
+    imitation throughput, and what pruning keeps and costs."""
     # 1. environment steps per second, rendering included, on one core (random moves, no STOP)
     env = NavEnv()
     rng = np.random.default_rng(cfg.seed)
@@ -3005,7 +2929,8 @@ def stage_bench(cfg, device):
           f"{IMG_H}x{IMG_W})")
     # 2. per-step policy latency with and without the KV cache, batch 1, real frames
     ck = os.path.join(cfg.out, "sft.pt")
-    if os.path.exists(ck):
+    trained = os.path.exists(ck)
+    if trained:
         policy = load_checkpoint(ck, device, make_command(ck))[0]
     else:
         policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
@@ -3013,6 +2938,8 @@ def stage_bench(cfg, device):
     frames = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=401)])[0])
     turns = (50, 100, 200, 400)
 
+    # timed by hand, not torch.utils.benchmark: a cached step's latency depends on the steps
+    # before it, and the no-cache row is timed alike so that the two compare
     def cached_ms(delta, repeats=3):  # median of the 10 steps up to each turn count, 3 rollouts
         live = torch.ones(1, dtype=torch.bool, device=device)
         ms = np.zeros((repeats, 401))
@@ -3028,7 +2955,6 @@ def stage_bench(cfg, device):
                 policy.step(cache, x, prev, torch.tensor([t], device=device), keep, goal, live)
                 ms[r, t] = 1e3 * (time.perf_counter() - s)
         return {str(k): float(np.median(ms[:, k - 9:k + 1])) for k in turns}
-
     kv = cached_ms(cfg.delta)
     nocache = {}
     with torch.no_grad():
@@ -3043,8 +2969,7 @@ def stage_bench(cfg, device):
     print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
     print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
     # 3. imitation steps per second, and the share of this machine's matmul rate they reach
-    demos = [demonstrate(TRAIN_SEEDS + k) for k in range(24)]
-    demos = attach_features(policy, demos, cfg.delta)
+    demos = attach_features(policy, [demonstrate(TRAIN_SEEDS + k) for k in range(24)], cfg.delta)
     il = imitation_rate(policy, demos, cfg)
     print(f"imitation: {il['steps_per_s']:.2f} steps/s (batches of {cfg.batch} drawn as training "
           f"draws them, {il['tokens_per_step']:.0f} tokens a step, one process, "
@@ -3052,17 +2977,17 @@ def stage_bench(cfg, device):
           f"{100 * il['matmul_share']:.0f} % of this machine's float32 matmul rate "
           f"({il['matmul_gflops']:.0f} GFLOP/s)")
     # 4. pruning: tokens kept on demonstrations, latency at 400 turns, success of the SFT checkpoint
-    pruning = []
     n_eval = min(cfg.eval_episodes, 100)
     feats = [d["feats"] for d in demos[:10]]
+    pruning = []
     for delta in sorted({1.0, 0.998, cfg.delta, 0.99, 0.98, 0.95}, reverse=True):
-        c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
         masks = prune_masks(feats, delta)
         kept = float(np.mean(np.concatenate([m[1:].ravel() for m in masks])))
-        sr = evaluate(policy, c, f"delta {delta}")["sr"] if os.path.exists(ck) else None
-        ms = cached_ms(delta)["400"]
-        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=ms, sr=sr))
-    no_sr = "" if os.path.exists(ck) else ": no SFT checkpoint, SR not measured"
+        c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
+        sr = evaluate(policy, c, f"delta {delta}")["sr"] if trained else None
+        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=cached_ms(delta)["400"],
+                            sr=sr))
+    no_sr = "" if trained else ": no SFT checkpoint, SR not measured"
     print(f"pruning (tokens kept on 10 demonstrations; SR on {n_eval} held-out episodes{no_sr}):")
     for p in pruning:
         sr = p["sr"] if p["sr"] is None else round(p["sr"], 1)
@@ -3075,25 +3000,15 @@ def stage_bench(cfg, device):
 
 def matmul_gflops(device, n=1024, seconds=2.0):
     """This machine's float32 matmul rate (GFLOP/s): the ceiling a step's matmuls could reach."""
-    a = torch.randn(n, n, device=device)
-    b = torch.randn(n, n, device=device)
-    a @ b
-    if device.type == "cuda":  # the warm-up done before the clock starts
-        torch.cuda.synchronize()
-    done, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        a @ b
-        done += 1
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return 2 * n ** 3 * done / (time.perf_counter() - t0) / 1e9
+    from torch.utils import benchmark
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    timer = benchmark.Timer("a @ b", globals=dict(a=a, b=b), num_threads=torch.get_num_threads())
+    return 2 * n ** 3 / timer.blocked_autorange(min_run_time=seconds).median / 1e9
 
 
 def il_flops(policy, batch):
-    """A hand count of one imitation step's floating-point operations. Forward, per block and
-    episode of L valid tokens: 24 L d^2 in the linear layers (qkv 3 d^2, out d^2, MLP 8 d^2 MACs
-    a token) and 2 L^2 d in causal attention (QK^T and AV over half the square); the projector
-    and the head beside them; the backward pass twice the forward."""
+    """One imitation step's FLOPs, counted by hand on valid tokens (FlopCounterMode would count the
+    padding): per block 24 L d^2 linear, 2 L^2 d attention; backward twice forward."""
     d, n_layers = policy.dims["d_model"], policy.dims["layers"]
     flops = 0.0
     for e in batch:
@@ -3105,8 +3020,8 @@ def il_flops(policy, batch):
 
 
 def imitation_rate(policy, demos, cfg, seconds=10.0):
-    """Imitation steps per second of a copy of `policy` on demonstrations, batches drawn by the
-    length-balanced sampler, and the hand-counted FLOP rate against this machine's matmul rate."""
+    """Imitation steps per second of a copy of policy on batches drawn as training draws them, and
+    their hand-counted FLOP rate against this machine's matmul rate."""
     policy = copy.deepcopy(policy)
     opt = torch.optim.AdamW(policy.trainable(), lr=1e-4)
     lengths = [len(d["actions"]) for d in demos]
@@ -3114,10 +3029,8 @@ def imitation_rate(policy, demos, cfg, seconds=10.0):
     batches = [[demos[i] for i in sampler(cfg.batch)] for _ in range(1000)]
     for b in batches[:2]:  # warm-up
         il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
-    n = 0
-    tokens = 0
-    flops = 0.0
-    t0 = time.perf_counter()
+    n, tokens, flops = 0, 0, 0.0
+    t0 = time.perf_counter()  # by hand, not torch.utils.benchmark: each step has its own batch
     while time.perf_counter() - t0 < seconds and 2 + n < len(batches):
         b = batches[2 + n]
         il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
@@ -3209,10 +3122,7 @@ def main(argv=None):
             return run_stage(cfg, device)
         finally:
             tdist.destroy_process_group()
-    if cfg.ranks:
-        n = cfg.ranks
-    else:
-        n = torch.cuda.device_count() if device.type == "cuda" else cores()
+    n = cfg.ranks or (torch.cuda.device_count() if device.type == "cuda" else cores())
     n = min(n, PPO_BATCH, cfg.batch)
     if cfg.stage in ("sft", "rl", "eval", "table") and n > 1:
         gpu_a_rank(device, n)

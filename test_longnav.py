@@ -784,6 +784,13 @@ def test_length_balanced_sampler_flattens_the_length_histogram():
     assert raw[0] > 0.7 and raw[8:].sum() > 0.02 and np.abs(raw - target).max() > 3 * target
 
 
+
+def test_uniform_sampling_with_no_short_demonstration_is_one_clear_line():
+    with pytest.raises(SystemExit, match="no demonstration is shorter than 400 steps"):
+        L.LengthSampler([450, 500], "uniform", np.random.default_rng(0))
+    assert len(L.LengthSampler([450, 500], "random", np.random.default_rng(0))(3)) == 3
+
+
 # ------------------------------------------------------------ HAPO
 def ragged(rng, n, lo=1, hi=40, outcome=False):
     lens = rng.integers(lo, hi, n)
