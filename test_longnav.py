@@ -698,6 +698,53 @@ def test_pruned_tokens_have_no_influence_on_any_output():
     assert (_onepass_logp(pol, [scribbled]) - _onepass_logp(pol, [ep])).abs().max() > 1e-4
 
 
+
+def test_a_rollouts_recorded_masks_are_eq_6_with_rows_reused():
+    """Seven episodes on two rows, each house rolled out again and again (as RL's groups are): a
+    row's next episode starts from no pruning history, though it sees the same first frame."""
+    eps = L.rollout(_walker(5), [1_000_530] * 4 + [1_000_531] * 3, range(7), 45,
+                    L.Config().delta, rows=2, record=True)
+    assert len({len(e["actions"]) for e in eps}) >= 3
+    for ep in eps:
+        assert np.array_equal(ep["keep"], _reference_masks(ep["feats"], L.Config().delta))
+    assert not all(ep["keep"].all() for ep in eps)
+
+
+def _fixed_policy(logits):
+    """A policy whose pi(. | s_t) is softmax(logits) at every step: a zero head with that bias."""
+    pol = L.Policy()
+    with torch.no_grad():
+        pol.head.weight.zero_()
+        pol.head.bias[:4] = torch.tensor(logits)
+    return pol
+
+
+def test_the_rollout_samples_from_pi():
+    """Eq. (8): pooled over every step of many episodes, the drawn actions follow softmax(logits)
+    (chi-square, 3 degrees of freedom); each draw is the inverse CDF at the next uniform of the
+    episode's own generator, seeded by its key."""
+    logits = [-2.5, 0.8, 0.1, -0.4]
+    eps = L.rollout(_fixed_policy(logits), [1_000_540 + i for i in range(40)], range(40), 40,
+                    L.Config().delta, rows=8)
+    drawn = np.concatenate([e["actions"] for e in eps])
+    assert len(drawn) > 500
+    pi = np.exp(logits) / np.exp(logits).sum()
+    expected = len(drawn) * pi
+    chi2 = (((np.bincount(drawn, minlength=4) - expected) ** 2) / expected).sum()
+    assert chi2 < 16.27                                       # p = 0.001 at 3 degrees of freedom
+    p = torch.log_softmax(torch.tensor(logits), -1).exp().numpy()   # as the rollout holds pi
+    for key, e in enumerate(eps):
+        rng = np.random.default_rng(key)
+        rebuilt = []
+        for _ in e["actions"]:
+            u, total, a = rng.random() * p.sum(), 0.0, 0
+            while a < 3 and total + p[a] < u:                 # the first action reaching u
+                total += p[a]
+                a += 1
+            rebuilt.append(a)
+        assert rebuilt == list(e["actions"])
+
+
 def test_rope_scores_depend_only_on_how_many_steps_apart():
     torch.manual_seed(0)
     # (B, S, heads, head_dim)
@@ -1144,6 +1191,57 @@ def test_the_dual_clip_and_clipcov_together():
     none = grad([False, False, False])
     torch.testing.assert_close(grad([True, False, False]), none, rtol=0, atol=0)  # no change
     assert not torch.allclose(grad([False, False, True]), none)   # freezing step 2 would change
+
+
+
+def test_the_ppo_update_applies_the_gradient_of_the_plain_objective(monkeypatch):
+    """ppo_update's gradient, ClipCov off, is autograd's of Eq. (11) written here per step from the
+    definitions: min(rho A, clip(rho, 1 - 0.2, 1 + 0.28) A), for A < 0 at least 3 A (the dual
+    clip), minus 0.001 KL(pi || pi_ref) over the four actions, weighted 1 / (B |tau_i|) within each
+    minibatch of B = 4; ragged trajectories, ratios over [0.1, 10], advantages of both signs."""
+    pol, ref = _walker(6), _walker(7)
+    trajs = L.rollout(pol, [1_000_550 + i for i in range(8)], range(8), 30, L.Config().delta,
+                      rows=8, record=True)
+    assert len({len(t["actions"]) for t in trajs}) >= 3
+    rng = np.random.default_rng(0)
+    for t in trajs:  # pi_old: the recorded policy's log-probs shifted so rho spans [0.1, 10]
+        t["logp"] = t["logp"] - rng.uniform(np.log(0.1), np.log(10), len(t["logp"]))
+    A = [rng.normal(0, 1.5, len(t["actions"])) for t in trajs]
+    seen = []
+
+    class Recorder:  # an optimiser that records the gradient it is handed, unclipped
+        def zero_grad(self):
+            pol.zero_grad()
+
+        def step(self):
+            seen.append([p.grad.clone() for p in pol.trainable()])
+    monkeypatch.setattr(L, "clipcov", lambda terms, gen=None: torch.zeros_like(terms.clipped) > 0)
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda params, norm: torch.tensor(0.0))
+    order = np.array([3, 0, 7, 5, 1, 6, 2, 4])
+    L.ppo_update(pol, ref, Recorder(), trajs, A, order, None)
+    assert len(seen) == 2
+    rho_all = []
+    for mb, got in zip((order[:4], order[4:]), seen):
+        J = 0.0
+        for i in mb:
+            t = trajs[i]
+            logits, is_act, _ = pol([t])
+            logp = torch.log_softmax(logits[is_act], -1)
+            with torch.no_grad():
+                logp_ref = torch.log_softmax(ref([t])[0][is_act], -1)
+            a = torch.as_tensor(t["actions"])
+            adv = torch.as_tensor(A[i], dtype=torch.float32)
+            rho = torch.exp(logp.gather(1, a[:, None])[:, 0] - torch.as_tensor(t["logp"]).float())
+            rho_all.append(rho.detach())
+            obj = torch.minimum(rho * adv, torch.clamp(rho, 0.8, 1.28) * adv)
+            obj = torch.where(adv < 0, torch.maximum(obj, 3.0 * adv), obj)
+            kl = (logp.exp() * (logp - logp_ref)).sum(-1)
+            J = J + (obj - 1e-3 * kl).sum() / (len(mb) * len(a))
+        expect = torch.autograd.grad(-J, pol.trainable())
+        for g, e in zip(got, expect):
+            torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-7)
+    rho = torch.cat(rho_all)
+    assert rho.min() < 0.2 and rho.max() > 5 and (rho > 3).any()   # both clips and the dual clip
 
 
 def test_kl_is_the_full_kl_over_the_four_actions():
