@@ -698,7 +698,6 @@ def test_pruned_tokens_have_no_influence_on_any_output():
     assert (_onepass_logp(pol, [scribbled]) - _onepass_logp(pol, [ep])).abs().max() > 1e-4
 
 
-
 def test_a_rollouts_recorded_masks_are_eq_6_with_rows_reused():
     """Seven episodes on two rows, each house rolled out again and again (as RL's groups are): a
     row's next episode starts from no pruning history, though it sees the same first frame."""
@@ -829,7 +828,6 @@ def test_length_balanced_sampler_flattens_the_length_histogram():
     target = 1 / 8
     assert np.abs(uniform[:8] - target).max() < 0.2 * target
     assert raw[0] > 0.7 and raw[8:].sum() > 0.02 and np.abs(raw - target).max() > 3 * target
-
 
 
 def test_uniform_sampling_with_no_short_demonstration_is_one_clear_line():
@@ -1191,7 +1189,6 @@ def test_the_dual_clip_and_clipcov_together():
     none = grad([False, False, False])
     torch.testing.assert_close(grad([True, False, False]), none, rtol=0, atol=0)  # no change
     assert not torch.allclose(grad([False, False, True]), none)   # freezing step 2 would change
-
 
 
 def test_the_ppo_update_applies_the_gradient_of_the_plain_objective(monkeypatch):
