@@ -39,8 +39,9 @@ written out in the comment above it or in its function's docstring.
 The method reaches the appendices through these names only: episode, Body, render, IMG_H, IMG_W,
 pretrain_encoder (A); my_share, gather_ranks, all_cat, sum_ranks, broadcast_weights, apply_grads
 (the ranks' shares, the optimiser step); make_demos, digest, save_checkpoint, save_interrupted,
-load_checkpoint, make_command, start_notes, run_name (files); Progress, log_metrics, RLMeter,
-scored, evaluate, describe, instruction_check, report_sft, report_rl (what a run prints).
+load_checkpoint, make_command, start_notes, overwrite_note, run_name (files); Progress,
+log_metrics, RLMeter, scored, evaluate, describe, instruction_check, report_sft, report_rl (what a
+run prints).
 """
 import argparse
 import contextlib
@@ -944,6 +945,7 @@ def stage_sft(cfg, device):
     demos = attach_features(policy, demos, cfg.delta)
     describe(policy, demos, cfg.delta)
     ck_path = os.path.join(cfg.out, "sft.pt")
+    overwrite_note(ck_path, cfg, "sft")
     metrics = os.path.join(cfg.out, "sft.jsonl")
     log_metrics(metrics, None, "w")  # a fresh file
     untrained = scored(policy, os.path.join(cfg.out, "untrained"), cfg)
@@ -1032,6 +1034,7 @@ def stage_rl(cfg, device):
     opt = torch.optim.AdamW(policy.trainable(), lr=cfg.rl_lr, weight_decay=0.0)
     name = run_name(cfg)
     ck_path = os.path.join(cfg.out, name + ".pt")
+    overwrite_note(ck_path, cfg, "rl")
     metrics = os.path.join(cfg.out, name + ".jsonl")
     log_metrics(metrics, None, "w")  # a fresh file
     t0 = time.time()
@@ -2502,6 +2505,18 @@ def stage_eval(cfg, device):
                                mean=rec["mean"], std=rec["std"]))
 
 
+def overwrite_note(path, cfg, stage):
+    """One line before a stage overwrites a checkpoint that was trained with other options."""
+    names = ("seed", "delta") + STAGE_OPTIONS[stage][1]
+    with contextlib.suppress(Exception):  # absent, torn or foreign: nothing to say
+        theirs = torch.load(path, map_location="cpu", weights_only=True)["config"]
+        other = [n for n in names if n not in NOT_TRAINING and theirs[n] != getattr(cfg, n)]
+        if other:
+            print(f"note: {path}, trained with other " + ", ".join(
+                f"--{n.replace('_', '-')} {theirs[n]}" for n in other) + ", is overwritten now "
+                "(another --out keeps both)")
+
+
 def run_is_complete(path, cfg, start):
     """Is path the whole run cfg asks for: every update, its options, begun from digest start?"""
     try:
@@ -3044,12 +3059,27 @@ def imitation_rate(policy, demos, cfg, seconds=10.0):
 
 
 # ---------------------------------------------------------------- the CLI
+# The options each stage reads beyond those every stage reads (--help groups them so).
+STAGE_OPTIONS = {
+    "sft": ("sft (and the encoder and model every later stage loads)",
+            ("views", "pretrain_steps", "demos", "sft_steps", "batch", "lr", "sampling", "d_model",
+             "layers", "heads", "strips")),
+    "rl": ("rl (and the table's runs)", ("episodes", "kernel", "sigma", "gamma", "group_size",
+                                         "reward", "rl_lr", "ppo_epochs", "eval_every")),
+    "eval": ("eval and table", ("eval_seeds", "train_seeds", "checkpoint"))}
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    every = p.add_argument_group("options of every stage")
+    group = {}
+    for title, names in STAGE_OPTIONS.values():
+        group.update(dict.fromkeys(names, p.add_argument_group(f"options of {title}")))
     for f in dataclasses.fields(Config):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
-                       choices=f.metadata["choices"], help=f.metadata["help"])
+        group.get(f.name, every).add_argument(
+            "--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
+            choices=f.metadata["choices"], help=f.metadata["help"])
     cfg = Config(**vars(p.parse_args(argv)))
     for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
         v = getattr(cfg, f.name)

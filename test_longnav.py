@@ -2015,6 +2015,33 @@ def test_bad_options_give_a_clear_error(argv, message, capsys):
     assert e.value.code == 2 and message in capsys.readouterr().err
 
 
+def test_help_groups_the_options_by_the_stage_that_reads_them(capsys):
+    with pytest.raises(SystemExit):
+        L.main(["--help"])
+    out = capsys.readouterr().out
+    heads = [out.index(h) for h in ("options of every stage", "options of sft", "options of rl",
+                                    "options of eval and table")]
+    assert heads == sorted(heads)
+
+    def group(flag):  # 1 to 4: the heading the option stands under
+        return sum(out.index(flag + " ", heads[0]) > h for h in heads)
+    flags = ("--seed", "--delta", "--sft-steps", "--heads", "--sigma", "--eval-every",
+             "--eval-seeds", "--checkpoint")
+    assert [group(f) for f in flags] == [1, 1, 2, 2, 3, 3, 4, 4]
+
+
+def test_a_stage_says_when_it_overwrites_a_checkpoint_of_other_options(sft_run, tmp_path, capsys):
+    out, _ = sft_run
+    path = os.path.join(out, "sft.pt")
+    L.overwrite_note(path, L.parse_args(TINY), "sft")
+    assert capsys.readouterr().out == ""                      # the same options: nothing to say
+    L.overwrite_note(path, L.parse_args(TINY + ["--lr", "0.01", "--sigma", "5"]), "sft")
+    line = capsys.readouterr().out                            # sigma: not an option of sft
+    assert line.startswith(f"note: {path}") and "--lr 0.002" in line and "sigma" not in line
+    L.overwrite_note(str(tmp_path / "absent.pt"), L.parse_args(TINY), "rl")
+    assert capsys.readouterr().out == ""
+
+
 def test_an_unwritable_run_folder_is_one_clear_line(tmp_path):
     (tmp_path / "file").write_text("a file, not a folder")
     with pytest.raises(SystemExit, match="cannot write to the run folder"):
