@@ -10,6 +10,7 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 import zlib
 from collections import deque
 
@@ -1610,9 +1611,13 @@ def test_ctrl_c_saves_a_loadable_checkpoint(sft_run, tmp_path, stage, ranks):
     argv = [sys.executable, "-u", L.__file__, "--stage", stage, "--out", str(tmp_path)]
     argv += MANY_RANKS + long + ["--eval-episodes", "1", "--ranks", str(ranks)]
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for line in p.stdout:                              # the first line of training's progress
-        if line.startswith(f"[{stage}] "):
-            break
+    watchdog = threading.Timer(120, p.kill)            # a child that never trains fails, not hangs
+    watchdog.start()
+    try:                                               # the first line of training's progress
+        started = any(line.startswith(f"[{stage}] ") for line in p.stdout)
+    finally:
+        watchdog.cancel()
+    assert started, p.communicate()[1]
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
     unit = "step" if stage == "sft" else "update"
