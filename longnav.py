@@ -361,7 +361,8 @@ class KVCache:
         (B, width, L): slot idx sees its row's slots 0..idx, the history and this step's tokens
         before it, never a stale one (an earlier episode's, or padding the next step overwrites)."""
         self.idx = self.n[:, None] + torch.arange(width, device=self.n.device)
-        return torch.arange(int(self.idx.max()) + 1, device=self.n.device) <= self.idx[:, :, None]
+        self.end = int(self.idx.max()) + 1  # the last slot written, + 1: what a layer attends to
+        return torch.arange(self.end, device=self.n.device) <= self.idx[:, :, None]
 
     def insert(self, layer, k, v):
         """Write this step's keys and values (B, width, heads, head_dim) of one layer; return the
@@ -369,8 +370,7 @@ class KVCache:
         rows = torch.arange(len(self.n), device=k.device)[:, None]
         self.k[layer][rows, self.idx] = k
         self.v[layer][rows, self.idx] = v
-        end = int(self.idx.max()) + 1
-        return self.k[layer][:, :end], self.v[layer][:, :end]
+        return self.k[layer][:, :self.end], self.v[layer][:, :self.end]
 
     def advance(self, kept):
         self.n += kept
@@ -2079,7 +2079,8 @@ def make_demos(cfg):
 
 
 def cached_demos(path, make):
-    """The demonstrations cached at path, else make() them (rank 0 writes the cache)."""
+    """The demonstrations cached at path, else make() them: rank 0 receives them all and writes
+    the cache, which the other ranks then read."""
     def load():
         z = np.load(path)
         ends = np.cumsum(z["lengths"])
@@ -2103,7 +2104,9 @@ def cached_demos(path, make):
               f"{lengths.mean():.0f} steps on average; cached in {path}")
     if n_ranks() > 1:
         tdist.barrier()
-    return load()  # on rank 0 too: the demonstrations in one form, made or read
+    if rank():
+        return load()
+    return [dict({k: d[k] for k in DEMO_ARRAYS}, cat=d["cat"]) for d in demos]  # not read back
 
 
 def load_encoder(path, encoder, device):
