@@ -673,8 +673,8 @@ def test_pruning_rule_first_frame_and_delta_one():
     assert L.prune_masks([np.repeat(frames[:1], 5, 0)], 1.0)[0].all()      # even identical frames
 
 
-def test_a_future_frame_never_changes_an_earlier_mask():
-    frames = L.demonstrate(1_000_601)["frames"]
+def test_a_future_frame_never_changes_an_earlier_mask(demos):
+    frames = max((d["frames"] for d in demos), key=len)
     delta, k = L.Config().delta, len(frames) // 2
     full = L.prune_masks([_features(frames)], delta)[0]
     assert not full.all()
@@ -1351,10 +1351,12 @@ TINY_RL = ["--stage", "rl", "--episodes", "16", "--eval-episodes", "4", "--ranks
 @pytest.fixture(scope="module")
 def rl_run(sft_run):
     out, _ = sft_run
-    return L.main(TINY_RL + ["--out", out])
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(L, "RL_STEPS", 40)                      # short rollouts: a quick test
+        return L.main(TINY_RL + ["--out", out])
 
 
-def test_tiny_rl_run(sft_run, rl_run):
+def test_tiny_rl_run(sft_run, rl_run, monkeypatch):
     out, sft = sft_run
     assert set(sft["encoder_accuracy"]) == {"object", "wall"}
     assert 0 < sft["pretrain_seconds"] < sft["seconds"]
@@ -1396,6 +1398,7 @@ def test_tiny_rl_run(sft_run, rl_run):
     assert L.digest(start.state_dict()) == ck["start"]
     for name, w in start.state_dict().items():  # ... and all but the frozen encoder learned
         assert torch.equal(w, ck["model"][name]) == name.startswith("encoder."), name
+    monkeypatch.setattr(L, "RL_STEPS", 40)
     d = L.main(
         [
             "--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "1", "--kernel",
@@ -1501,20 +1504,6 @@ def test_shares_cover_every_item_once_and_balanced_shares_balance(monkeypatch):
     assert [sum(sizes[i] for i in b) for b in bal] == [13, 13, 12, 12]
 
 
-def test_two_ranks_make_the_same_update_as_one_process():
-    """Each rank rolls out and trains on its share; gathered buffers, summed gradients and the
-    minibatch-wide ClipCov make the update one process's over the same 16 trajectories."""
-    A1, norms1, params1 = _hapo_update()
-    ranks = L.launch(_hapo_update, 2)
-    # the same advantages on every rank
-    assert ranks[0][0] == ranks[1][0]
-    for a, b in zip(A1, ranks[0][0]):
-        np.testing.assert_allclose(a, b, atol=1e-5)
-    np.testing.assert_allclose(ranks[0][1], norms1, rtol=1e-5)             # the same gradients ...
-    assert np.array_equal(ranks[0][2], ranks[1][2])                        # ... so identical ranks
-    np.testing.assert_allclose(ranks[0][2], params1, atol=1e-5)
-
-
 def _evaluated(seeds):
     pol = _walker(2)
     mine = L.my_share(seeds)
@@ -1522,11 +1511,26 @@ def _evaluated(seeds):
     return [(e["seed"], e["actions"].tolist(), e["success"], e["spl"]) for e in eps]
 
 
-def test_evaluation_with_two_ranks_gives_the_same_episodes():
-    """Sampling is keyed by episode, so the same held-out episodes come out whatever rank and row
+def _update_and_evaluation():  # rank-side: the two checks below share one start of two ranks
+    return _hapo_update(), _evaluated(list(range(10)))
+
+
+def test_two_ranks_make_one_process_update_and_evaluation():
+    """Each rank rolls out and trains on its share; gathered buffers, summed gradients and the
+    minibatch-wide ClipCov make the update one process's over the same 16 trajectories. And
+    sampling is keyed by episode, so the same held-out episodes come out whatever rank and row
     they ran in."""
-    seeds = list(range(10))
-    assert L.launch(_evaluated, 2, seeds)[0] == _evaluated(seeds)
+    (A1, norms1, params1), episodes = _update_and_evaluation()
+    ranks = L.launch(_update_and_evaluation, 2)
+    updates = [u for u, _ in ranks]
+    # the same advantages on every rank
+    assert updates[0][0] == updates[1][0]
+    for a, b in zip(A1, updates[0][0]):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    np.testing.assert_allclose(updates[0][1], norms1, rtol=1e-5)           # the same gradients ...
+    assert np.array_equal(updates[0][2], updates[1][2])                    # ... so identical ranks
+    np.testing.assert_allclose(updates[0][2], params1, atol=1e-5)
+    assert ranks[0][1] == episodes
 
 
 def _failing_rl(out):
@@ -1601,10 +1605,12 @@ def test_two_launched_ranks_train_what_one_process_trains(sft_run, tmp_path):
     _assert_same_sft(str(tmp_path), out)
 
 
-@pytest.mark.parametrize("stage, ranks", [("sft", 1), ("sft", 2), ("rl", 1), ("rl", 2)])
+@pytest.mark.parametrize("stage, ranks", [("sft", 1), ("sft", 2), ("rl", 2)])
 def test_ctrl_c_saves_a_loadable_checkpoint(sft_run, tmp_path, stage, ranks):
     """SIGINT after the first progress line of training: the run ends within a minute with one
-    notice, leaving a whole checkpoint of the steps done and no temporary file."""
+    notice, leaving a whole checkpoint of the steps done and no temporary file. sft runs as one
+    process and as the launcher's ranks; rl's save is the same code under either, run here under
+    the launcher."""
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("demos-", "encoder-", "sft.pt"))
     long = ["--sft-steps", "100000"] if stage == "sft" else ["--episodes", "160000"]
@@ -1688,7 +1694,8 @@ def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypa
     run of one update (the first update is the same in both)."""
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("sft.pt",))
-    monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts: a quick test
+    monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts and
+    monkeypatch.setattr(L, "EVAL_STEPS", 40)                 # evaluations: a quick test
     rl = TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1"]
     def first_update():
         with open(tmp_path / "rl-timestep-s30.jsonl") as f:
@@ -1725,6 +1732,7 @@ def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path, monkeypatch, caps
     ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
     torch.save(dict(ck, interrupted=True), tmp_path / "sft.pt")
     monkeypatch.setattr(L, "RL_STEPS", 40)
+    monkeypatch.setattr(L, "EVAL_STEPS", 40)
     s = L.main(TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1", "--kernel", "constant",
                           "--reward", "sparse"])
     assert f"note: {tmp_path / 'sft.pt'} is from an interrupted run" in capsys.readouterr().out
@@ -1904,7 +1912,8 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("sft.pt",))
     monkeypatch.setattr(L, "TABLE_RUNS", (("timestep", "dense"), ("constant", "dense")))
-    monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts: a quick test
+    monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts and
+    monkeypatch.setattr(L, "EVAL_STEPS", 40)                 # evaluations: a quick test
     argv = ["--stage", "table", "--out", str(tmp_path), "--episodes", "16", "--eval-episodes", "1",
             "--eval-seeds", "2", "--train-seeds", "1", "--ranks", "1"]
     rolled = []                                              # (checkpoint, evaluation seed)
