@@ -2515,9 +2515,10 @@ def overwrite_note(path, cfg, stage):
         theirs = torch.load(path, map_location="cpu", weights_only=True)["config"]
         other = [n for n in names if n not in NOT_TRAINING and theirs[n] != getattr(cfg, n)]
         if other:
+            keep = "another --out" + (" holding a copy of sft.pt" if stage == "rl" else "")
             print(f"note: {path}, trained with other " + ", ".join(
-                f"--{n.replace('_', '-')} {theirs[n]}" for n in other) + ", is overwritten now "
-                "(another --out keeps both)")
+                f"--{n.replace('_', '-')} {theirs[n]}" for n in other) + f", is overwritten now "
+                f"({keep} keeps both)")
 
 
 def run_is_complete(path, cfg, start):
