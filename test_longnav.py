@@ -2055,8 +2055,8 @@ def test_a_stage_says_when_it_overwrites_a_checkpoint_of_other_options(sft_run, 
     assert "(another --out keeps both)" in line
     L.overwrite_note(path, L.parse_args(TINY + ["--rl-lr", "0.5"]), "rl")  # rl needs its sft.pt
     line = capsys.readouterr().out
-    assert "--rl-lr 0.0001" in line and line.endswith("(another --out holding a copy of sft.pt "
-                                                       "keeps both)\n")
+    keep = "(another --out holding a copy of sft.pt keeps both)\n"
+    assert "--rl-lr 0.0001" in line and line.endswith(keep)
     L.overwrite_note(str(tmp_path / "absent.pt"), L.parse_args(TINY), "rl")
     assert capsys.readouterr().out == ""
 
