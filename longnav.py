@@ -2929,6 +2929,11 @@ def stage_show(cfg, device):
 
 
 # ---------------------------------------------------------------- the bench
+# The bench's sizes: seconds a timed loop runs, the turns its latency is read at, and the
+# demonstrations imitation is timed on (the tests run it smaller)
+BENCH_SECONDS, BENCH_TURNS, BENCH_DEMOS = 5.0, (50, 100, 200, 400), 24
+
+
 def stage_bench(cfg, device):
     """Environment steps per second, per-step policy latency with and without the KV cache,
     imitation throughput, and what pruning keeps and costs."""
@@ -2938,7 +2943,7 @@ def stage_bench(cfg, device):
     moves = np.array([FORWARD, FORWARD, LEFT, RIGHT])
     env.reset(TRAIN_SEEDS)
     n, t0 = 0, time.time()
-    while time.time() - t0 < 5:
+    while time.time() - t0 < BENCH_SECONDS:
         _, _, term, trunc, _ = env.step(int(moves[rng.integers(4)]))
         n += 1
         if term or trunc:
@@ -2954,26 +2959,27 @@ def stage_bench(cfg, device):
     else:
         policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
     policy.eval()
-    frames = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=401)])[0])
-    turns = (50, 100, 200, 400)
+    turns = BENCH_TURNS
+    T = turns[-1] + 1
+    frames = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=T)])[0])
 
     # timed by hand, not torch.utils.benchmark: a cached step's latency depends on the steps
     # before it, and the no-cache row is timed alike so that the two compare
     def cached_ms(delta, repeats=3):  # median of the 10 steps up to each turn count, 3 rollouts
         live = torch.ones(1, dtype=torch.bool, device=device)
-        ms = np.zeros((repeats, 401))
+        ms = np.zeros((repeats, T))
         goal = torch.zeros(1, dtype=torch.long, device=device)
         for r in range(repeats):
-            cache = policy.new_cache(1, 401)
-            pruner = Pruner(1, delta, 401, policy.P, device)
-            for t in range(401):
+            cache = policy.new_cache(1, T)
+            pruner = Pruner(1, delta, T, policy.P, device)
+            for t in range(T):
                 s = time.perf_counter()
                 x = policy.encode(frames[t:t + 1])
                 keep = pruner(x, live)
                 prev = torch.tensor([FORWARD if t else START], device=device)
                 policy.step(cache, x, prev, torch.tensor([t], device=device), keep, goal, live)
                 ms[r, t] = 1e3 * (time.perf_counter() - s)
-        return {str(k): float(np.median(ms[:, k - 9:k + 1])) for k in turns}
+        return {str(k): float(np.median(ms[:, max(k - 9, 0):k + 1])) for k in turns}
     kv = cached_ms(cfg.delta)
     nocache = {}
     with torch.no_grad():
@@ -2988,14 +2994,15 @@ def stage_bench(cfg, device):
     print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
     print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
     # 3. imitation steps per second, and the share of this machine's matmul rate they reach
-    demos = attach_features(policy, [demonstrate(TRAIN_SEEDS + k) for k in range(24)], cfg.delta)
-    il = imitation_rate(policy, demos, cfg)
+    demos = [demonstrate(TRAIN_SEEDS + k) for k in range(BENCH_DEMOS)]
+    demos = attach_features(policy, demos, cfg.delta)
+    il = imitation_rate(policy, demos, cfg, 2 * BENCH_SECONDS)
     print(f"imitation: {il['steps_per_s']:.2f} steps/s (batches of {cfg.batch} drawn as training "
           f"draws them, {il['tokens_per_step']:.0f} tokens a step, one process, "
           f"{torch.get_num_threads()} threads): {il['gflops']:.1f} GFLOP/s by a hand count, "
           f"{100 * il['matmul_share']:.0f} % of this machine's float32 matmul rate "
           f"({il['matmul_gflops']:.0f} GFLOP/s)")
-    # 4. pruning: tokens kept on demonstrations, latency at 400 turns, success of the SFT checkpoint
+    # 4. pruning: tokens kept on demonstrations, latency at the most turns, SR of the SFT checkpoint
     n_eval = min(cfg.eval_episodes, 100)
     feats = [d["feats"] for d in demos[:10]]
     pruning = []
@@ -3004,14 +3011,15 @@ def stage_bench(cfg, device):
         kept = float(np.mean(np.concatenate([m[1:].ravel() for m in masks])))
         c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
         sr = evaluate(policy, c, f"delta {delta}")["sr"] if trained else None
-        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=cached_ms(delta)["400"],
+        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=cached_ms(delta)[str(T - 1)],
                             sr=sr))
     no_sr = "" if trained else ": no SFT checkpoint, SR not measured"
-    print(f"pruning (tokens kept on 10 demonstrations; SR on {n_eval} held-out episodes{no_sr}):")
+    print(f"pruning (tokens kept on {len(feats)} demonstrations; SR on {n_eval} held-out episodes"
+          f"{no_sr}):")
     for p in pruning:
         sr = p["sr"] if p["sr"] is None else round(p["sr"], 1)
         print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  "
-              f"{p['step_ms']:6.2f} ms/step at 400 turns  SR {sr}")
+              f"{p['step_ms']:6.2f} ms/step at {T - 1} turns  SR {sr}")
     return finish("bench", dict(env_steps_per_s=round(sps), kv_step_ms=kv, nocache_step_ms=nocache,
                                 imitation=il, pruning=pruning, device=str(device),
                                 threads=torch.get_num_threads()))
@@ -3057,7 +3065,7 @@ def imitation_rate(policy, demos, cfg, seconds=10.0):
         flops += il_flops(policy, b)
         n += 1
     wall = time.perf_counter() - t0
-    peak = matmul_gflops(policy.device)
+    peak = matmul_gflops(policy.device, seconds=seconds / 5)
     return dict(steps_per_s=n / wall, tokens_per_step=tokens / n, gflops=flops / wall / 1e9,
                 matmul_gflops=peak, matmul_share=flops / wall / 1e9 / peak)
 

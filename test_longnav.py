@@ -2077,6 +2077,30 @@ def _read_png(path):
     return data[:8], rows[:, 0], rows[:, 1:].reshape(h, w, 3)
 
 
+def test_bench_runs_at_a_tiny_size(sft_run, tmp_path, monkeypatch):
+    """--stage bench, made small: every figure is there, and what it says pruning keeps is what
+    Eq. (6) written out keeps of the same demonstrations."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("sft.pt",))                  # a trained policy: SR is measured
+    monkeypatch.setattr(L, "BENCH_SECONDS", 0.2)
+    monkeypatch.setattr(L, "BENCH_TURNS", (5, 10))
+    monkeypatch.setattr(L, "BENCH_DEMOS", 3)
+    monkeypatch.setattr(L, "EVAL_STEPS", 40)
+    b = L.main(["--stage", "bench", "--out", str(tmp_path), "--eval-episodes", "1"])
+    assert b["env_steps_per_s"] > 0 and set(b["kv_step_ms"]) == set(b["nocache_step_ms"]) == {
+        "5", "10"}
+    il = b["imitation"]
+    assert il["steps_per_s"] > 0 and il["tokens_per_step"] > 0
+    assert il["matmul_share"] == pytest.approx(il["gflops"] / il["matmul_gflops"])
+    kept = {p["delta"]: p["kept_fraction"] for p in b["pruning"]}
+    assert kept[1.0] == 1.0 and all(p["sr"] is not None for p in b["pruning"])
+    policy = L.load_checkpoint(str(tmp_path / "sft.pt"), torch.device("cpu"), "")[0]
+    feats = [policy.encode(L.demonstrate(L.TRAIN_SEEDS + k)["frames"]).numpy() for k in range(3)]
+    delta = L.Config().delta
+    masks = [_reference_masks(f, delta)[1:].ravel() for f in feats]
+    assert kept[delta] == pytest.approx(np.mean(np.concatenate(masks)))
+
+
 def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
     s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path)])
     house, *_ , start, _ = L.episode(3)
