@@ -3011,15 +3011,15 @@ def stage_bench(cfg, device):
         kept = float(np.mean(np.concatenate([m[1:].ravel() for m in masks])))
         c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
         sr = evaluate(policy, c, f"delta {delta}")["sr"] if trained else None
-        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=cached_ms(delta)[str(T - 1)],
-                            sr=sr))
+        step_ms = cached_ms(delta)[str(turns[-1])]
+        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=step_ms, sr=sr))
     no_sr = "" if trained else ": no SFT checkpoint, SR not measured"
     print(f"pruning (tokens kept on {len(feats)} demonstrations; SR on {n_eval} held-out episodes"
           f"{no_sr}):")
     for p in pruning:
         sr = p["sr"] if p["sr"] is None else round(p["sr"], 1)
         print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  "
-              f"{p['step_ms']:6.2f} ms/step at {T - 1} turns  SR {sr}")
+              f"{p['step_ms']:6.2f} ms/step at {turns[-1]} turns  SR {sr}")
     return finish("bench", dict(env_steps_per_s=round(sps), kv_step_ms=kv, nocache_step_ms=nocache,
                                 imitation=il, pruning=pruning, device=str(device),
                                 threads=torch.get_num_threads()))
@@ -3046,7 +3046,7 @@ def il_flops(policy, batch):
     return 3 * flops
 
 
-def imitation_rate(policy, demos, cfg, seconds=10.0):
+def imitation_rate(policy, demos, cfg, seconds):
     """Imitation steps per second of a copy of policy on batches drawn as training draws them, and
     their hand-counted FLOP rate against this machine's matmul rate."""
     policy = copy.deepcopy(policy)
