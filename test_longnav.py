@@ -724,8 +724,8 @@ def test_the_rollout_samples_from_pi():
     (chi-square, 3 degrees of freedom); each draw is the inverse CDF at the next uniform of the
     episode's own generator, seeded by its key."""
     logits = [-2.5, 0.8, 0.1, -0.4]
-    eps = L.rollout(_fixed_policy(logits), [1_000_540 + i for i in range(40)], range(40), 40,
-                    L.Config().delta, rows=8)
+    seeds = [L.EVAL_SEEDS + i for i in range(40)]  # built (cached) by the evaluation set's check
+    eps = L.rollout(_fixed_policy(logits), seeds, range(40), 40, L.Config().delta, rows=8)
     drawn = np.concatenate([e["actions"] for e in eps])
     assert len(drawn) > 500
     pi = np.exp(logits) / np.exp(logits).sum()
@@ -1511,17 +1511,24 @@ def _evaluated(seeds):
     return [(e["seed"], e["actions"].tolist(), e["success"], e["spl"]) for e in eps]
 
 
-def _update_and_evaluation():  # rank-side: the two checks below share one start of two ranks
+def _update_evaluation_and_imitation(out=None):
+    """Rank-side: one start of two ranks for the test below's three checks; out: the folder of a
+    --ranks 2 imitation run (the stage main launches), none in the one process."""
+    if out:
+        argv = ["--stage", "sft", "--out", out] + MANY_RANKS + ["--ranks", "2"]
+        L.run_stage(L.parse_args(argv), torch.device("cpu"))
     return _hapo_update(), _evaluated(list(range(10)))
 
 
-def test_two_ranks_make_one_process_update_and_evaluation():
+def test_two_ranks_make_one_process_update_evaluation_and_imitation(sft_run, tmp_path):
     """Each rank rolls out and trains on its share; gathered buffers, summed gradients and the
-    minibatch-wide ClipCov make the update one process's over the same 16 trajectories. And
-    sampling is keyed by episode, so the same held-out episodes come out whatever rank and row
-    they ran in."""
-    (A1, norms1, params1), episodes = _update_and_evaluation()
-    ranks = L.launch(_update_and_evaluation, 2)
+    minibatch-wide ClipCov make the update one process's over the same 16 trajectories. Sampling
+    is keyed by episode, so the same held-out episodes come out whatever rank and row they ran
+    in. And --ranks 2 imitates as --ranks 1 does: the same losses and weights, to 1e-5."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path)
+    (A1, norms1, params1), episodes = _update_evaluation_and_imitation()
+    ranks = L.launch(_update_evaluation_and_imitation, 2, str(tmp_path))
     updates = [u for u, _ in ranks]
     # the same advantages on every rank
     assert updates[0][0] == updates[1][0]
@@ -1531,6 +1538,7 @@ def test_two_ranks_make_one_process_update_and_evaluation():
     assert np.array_equal(updates[0][2], updates[1][2])                    # ... so identical ranks
     np.testing.assert_allclose(updates[0][2], params1, atol=1e-5)
     assert ranks[0][1] == episodes
+    _assert_same_sft(str(tmp_path), out)
 
 
 def _failing_rl(out):
@@ -1595,14 +1603,6 @@ def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeyp
         L.main(argv[2:])
     assert five.value.code.startswith("error: 5 ranks") and "\n" not in five.value.code
     assert capsys.readouterr().err == ""                # the exit's line is all stderr gets
-
-
-def test_two_launched_ranks_train_what_one_process_trains(sft_run, tmp_path):
-    """--ranks 2 (the launcher): the same imitation losses and weights as --ranks 1, to 1e-5."""
-    out, _ = sft_run
-    _copy_caches(out, tmp_path)
-    L.main(["--stage", "sft", "--out", str(tmp_path)] + MANY_RANKS + ["--ranks", "2"])
-    _assert_same_sft(str(tmp_path), out)
 
 
 @pytest.mark.parametrize("stage, ranks", [("sft", 1), ("sft", 2), ("rl", 2)])
