@@ -10,7 +10,7 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
     python longnav.py --stage sft     # encoder pretraining + imitation warm-up, then held-out SR
     python longnav.py --stage rl      # HAPO fine-tuning of the SFT checkpoint
     python longnav.py --stage eval    # a checkpoint's held-out table over evaluation seeds
-    python longnav.py --stage table   # the paper's Table III: every RL row over training seeds
+    python longnav.py --stage table   # the paper's Table IV: every RL row over training seeds
     python longnav.py --stage show    # pictures: the walks of demonstrator and policy, curves
     python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
     torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft, rl, eval and
@@ -2367,13 +2367,13 @@ def run_name(cfg):
 
 
 def kernel_name(kernel, sigma):
-    """A kernel as the paper's Table III names it."""
+    """A kernel as the paper's Table IV (multi-turn RL) names it."""
     return {"constant": "sigma=inf", "trajectory": "per-traj", "timestep": f"sigma={sigma:g}",
             "distance": f"distance, {sigma:g}"}[kernel]
 
 
 def row_label(cfg):
-    """The run's row in the paper's Table III."""
+    """The run's row in the paper's Table IV."""
     label = f"HAPO ({kernel_name(cfg.kernel, cfg.sigma)})"
     if cfg.reward == "sparse":  # the paper's REINFORCE++ row: one baseline for all, 1/0 outcome
         return "REINFORCE++ (sparse)" if cfg.kernel == "constant" else label + " sparse"
@@ -2658,7 +2658,7 @@ def table_figures(records, summaries, cfg):
 
 
 def stage_table(cfg, device):
-    """The paper's Table III from the run folder's sft.pt, RL rows over training seeds; resumable
+    """The paper's Table IV from the run folder's sft.pt, RL rows over training seeds; resumable
     run by run (a whole run is not redone), table.md holding the runs done so far."""
     t0 = time.time()
     sft_path = os.path.join(cfg.out, "sft.pt")
