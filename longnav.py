@@ -22,14 +22,15 @@ written out in the comment above it or in its function's docstring.
   1. The task (Sec. III-A)          NavEnv: reset, step, the dense reward, success and SPL;
                                     summarize: SR and SPL by horizon bin
   2. The rollout (Sec. III-B, IV-A) Encoder: x_t = E(v_t) (Eq. 5); Pruner: the mask m_t (Eq. 6);
-                                    Policy.tokens: the state s_t (Eq. 7); KVCache, Policy.step:
-                                    the multi-turn policy (Eq. 2); sample: a_t ~ pi (Eq. 1, 8);
-                                    rollout: all of it, batched; Policy.forward: the same logits
-                                    in one teacher-forced pass (imitation, PPO)
+                                    Policy.conversation: the multi-turn policy plainly (Eq. 2, 7),
+                                    the way in; Policy.tokens: the state s_t (Eq. 7); KVCache,
+                                    Policy.step: the same logits, cached and batched; sample:
+                                    a_t ~ pi (Eq. 1, 8); rollout: all of it, batched;
+                                    Policy.forward: the same logits in one teacher-forced pass
   3. HAPO (Sec. III-C, IV-B)        discounted_returns: G (Eq. 3); kernel_features: f and K
                                     (Eq. 9); baseline: the leave-one-out V (Eq. 4); whiten:
                                     A_norm (Eq. 11); hapo_advantages: all of it; beside it the
-                                    special cases (REINFORCE++, GRPO: group_standardise, RLOO)
+                                    special cases (REINFORCE++; GRPO, RLOO: baseline(outcome))
   4. Training (Sec. IV-C)           LengthSampler, il_loss, il_step (Eq. 10); ppo_terms, clipcov,
                                     ppo_loss, ppo_update (Eq. 11); stage_sft, rl_update, stage_rl
   Appendix A, the world (Habitat's stand-in): the house, its physics, the occupancy grid and its
@@ -38,10 +39,10 @@ written out in the comment above it or in its function's docstring.
     records and the table, pictures, the bench, the CLI.
 The method reaches the appendices through these names only: episode, Body, render, IMG_H, IMG_W,
 pretrain_encoder (A); my_share, gather_ranks, all_cat, sum_ranks, broadcast_weights, apply_grads
-(the ranks' shares, the optimiser step); make_demos, digest, save_checkpoint, save_interrupted,
-load_checkpoint, make_command, start_notes, overwrite_note, run_name (files); Progress,
-log_metrics, RLMeter, scored, evaluate, describe, instruction_check, report_sft, report_rl (what a
-run prints).
+(the ranks' shares; the optimiser step, its gradient clipped to norm 1: not in the paper);
+make_demos, digest, save_checkpoint, save_interrupted, load_checkpoint, make_command, start_notes,
+overwrite_note, run_name (files); Progress, log_metrics, RLMeter, scored, evaluate, describe,
+instruction_check, report_sft, report_rl (what a run prints).
 """
 import argparse
 import contextlib
@@ -107,9 +108,10 @@ class Config:
     # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
     episodes: int = _opt(4000, "RL training rollouts (the paper's budget), rounded down to "
                                "updates of 16", lo=16)
-    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (GRPO's group), "
-                                   "timestep (steps taken) or distance (steps still to walk: the "
-                                   "goal's geodesic distance / 0.25 m)", KERNELS)
+    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (the other "
+                                   "rollouts of the same house), timestep (steps taken) or "
+                                   "distance (steps still to walk: the goal's geodesic distance "
+                                   "/ 0.25 m)", KERNELS)
     sigma: float = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. 9)",
                         lo=1e-3, hi=1e6)
     gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
@@ -379,7 +381,8 @@ class KVCache:
 def rope(x, pos):
     """RoPE over the step index: channel pairs of q and k (B, S, heads, head_dim) turn by angles
     proportional to the step pos (B, S), so a score depends on how many steps apart two tokens
-    are, and a step's tokens share one position (as Qwen2-VL's M-RoPE gives a frame one)."""
+    are, and a step's tokens share one position (our choice, as the temporal index of Qwen2-VL's
+    M-RoPE gives a frame one)."""
     hd = x.shape[-1]
     angle = pos[..., None, None].float() / 100 ** (torch.arange(0, hd, 2, device=x.device) / hd)
     x1, x2 = x[..., 0::2], x[..., 1::2]
@@ -418,8 +421,9 @@ class Policy(nn.Module):
     trainable projector (a VLM's merger), and the token e_{t-1} of the previous action, at which
     pi(. | s_t) is read (Eq. 8). Where we depart from the paper: e_{t-1} also carries the goal, as
     a multi-turn prompt restates it (our small policy, trained from scratch, did not learn to read
-    a goal given once). Every token has its step index (RoPE) and its slot (which strip, action or
-    instruction), so removing pruned tokens never changes what the rest mean."""
+    a goal given once); and e_{t-1} follows f_t, where Eq. (2) has a_{t-1} before v_t, so that pi
+    is read at a token pruning never drops. Every token has its step index (RoPE) and its slot
+    (strip, action or instruction), so removing pruned tokens never changes what the rest mean."""
 
     def __init__(self, d_model=64, layers=2, heads=2, strips=4):
         super().__init__()
@@ -482,9 +486,38 @@ class Policy(nn.Module):
         return KVCache(len(self.blocks), rows, max_steps, self.P, h, d // h, self.device)
 
     @torch.no_grad()
+    def conversation(self, feats, keep, actions, cat):
+        """The plain form of Eq. (2) and (7), the way in to step: one episode's conversation as a
+        growing list of tokens, the instruction, then per step t the kept visual tokens f_t and
+        e_{t-1}; pi(. | s_t) from one causal pass over the whole list so far, read at e_{t-1}.
+        No cache, no batch, no padding. From an episode's recorded features (T, P, FEAT), masks
+        (T, P), actions and goal; returns the logits (T, 4) step computes (the tests prove it)."""
+        slot, dev = self.slot.weight, self.device
+        goal = self.instr(torch.tensor(cat, device=dev))
+        tokens, pos, logits = [goal + slot[self.slot_instr]], [0], []
+        for t in range(len(actions)):
+            for p in range(self.P):
+                if keep[t][p]:  # f_t = m_t x_t: a pruned token is never in the list
+                    x = torch.as_tensor(feats[t][p], device=dev)
+                    tokens.append(self.proj(x) + slot[p])                           # Eq. (6)
+                    pos.append(t)
+            prev = torch.tensor(START if t == 0 else int(actions[t - 1]), device=dev)
+            tokens.append(self.act(prev) + goal + slot[self.slot_act])              # Eq. (5)
+            pos.append(t)
+            # s_t: I, then per step f_0 e_START, f_1 e_0, ..., f_t e_{t-1} (t from 0 here)
+            s = torch.stack(tokens)[None]                                           # Eq. (7)
+            z = self.trunk(s, torch.tensor([pos], device=dev), None)                 # Eq. (2)
+            logits.append(z[0, -1, :len(ACTIONS)])
+        return torch.stack(logits)
+
+    @torch.no_grad()
     def step(self, cache, feats, prev, t, keep, cat, live):
         """Eq. (2) for a batch of rows, the history read from the cache: pi(. | I, v_1..t-1,
-        a_1..t-1, v_t) as the action logits (B, 4). Only each row's new tokens are computed."""
+        a_1..t-1, v_t) as the action logits (B, 4), what conversation computes. Only each row's
+        new tokens are computed, the earlier steps' keys and values read from the cache. A row
+        writes its k new tokens (the instruction at t = 0, its kept f_t, e_{t-1}), then padding
+        up to the widest row's; the mask hides the padding, and advance(k) lets the next step
+        overwrite it."""
         x, valid, pos = self.tokens(feats, prev, t, keep, cat)                  # Eq. (7)
         valid &= live[:, None]
         k = valid.sum(1)
@@ -695,9 +728,10 @@ def baseline(G, feat, K, n_new, loo=True, outcome=False):
 
 
 def whiten(A):
-    """Eq. (11)'s A_norm = (A - mean(A | B)) / std(A | B) over the batch's steps (REINFORCE++'s
-    global normalisation, verl's unbiased variance). Where we depart from the paper: eps inside
-    the root, as verl; the paper's "/ std + eps" would not guard the division."""
+    """Eq. (11)'s A_norm = (A - mean(A | B)) / std(A | B) over the steps of an update's
+    ROLLOUT_BATCH new trajectories (this B is neither Eq. (4)'s buffer nor the 1 / B of Eq. (11)'s
+    minibatch), REINFORCE++'s global normalisation with verl's unbiased variance. Where we depart
+    from the paper: eps inside the root, as verl; its "/ std + eps" would not guard the division."""
     flat = np.concatenate(A)
     var = flat.var(ddof=1) if len(flat) > 1 else 0.0
     return [(a - flat.mean()) / np.sqrt(var + 1e-8) for a in A]                      # Eq. (11)
@@ -823,9 +857,11 @@ CLIP_LOW, CLIP_HIGH = 0.2, 0.28   # the asymmetric clip [1 - eps_l, 1 + eps_h] (
 DUAL_CLIP = 3.0                   # A < 0: loss at most 3 |A| (verl's c; the paper gives no c)
 KL_BETA = 1e-3                    # beta of the KL term
 COV_RATIO, COV_LB, COV_UB = 2e-4, 1.0, 5.0                            # ClipCov (Cui et al. 2025)
-ROLLOUT_BATCH = 16                # new trajectories per update
+# Eq. (4) and (11) call three sets B (Eq. 10 a fourth, imitation's --batch): the baseline's pool,
+# the batch whitened (the appendix's "rollout buffer" of 16) and the minibatch
+ROLLOUT_BATCH = 16                # new trajectories per update: the batch whiten normalises over
 BUFFER = 256                      # the baseline's pool of trajectories (Eq. 4's buffer B)
-PPO_BATCH = 4                     # trajectories per minibatch
+PPO_BATCH = 4                     # trajectories per minibatch (Eq. 11's B in 1 / (B |tau_i|))
 
 
 class StepTerms(NamedTuple):
@@ -864,7 +900,8 @@ def clipcov(terms, gen=None, ratio=COV_RATIO):
     """ClipCov (Cui et al. 2025), the paper's entropy mask: of a minibatch's unclipped steps whose
     covariance (A - mean A)(log pi - mean log pi) lies in (lb, ub), max(1, ratio x all its steps)
     (verl's clip_num) drawn at random get no policy gradient, so the entropy does not collapse.
-    Returns those steps (bool)."""
+    At this scale that is at most one step a minibatch: int(ratio x steps) is 0 below 5,000
+    steps, so max(1, .) is 1, and none where no step is a candidate. Returns those steps (bool)."""
     A, lp, was_clipped = terms.adv, terms.logp, terms.clipped > 0
     chosen = torch.zeros_like(was_clipped)
     if ratio > 0:
@@ -879,8 +916,8 @@ def ppo_loss(pg, kl, weight, masked):
     """The HAPO objective (Eq. 11) as a loss, from ppo_terms' pg and kl; masked: the steps ClipCov
     chose, which keep only their KL term."""
     # J = E[1/B sum_i 1/|tau_i| sum_t (min(rho A, clip(rho) A) - beta KL)], negated: `weight`
-    # holds each step's 1 / (B |tau_i|), so the sum is the mean over each trajectory's steps, then
-    # over trajectories (a long trajectory counts once, not once per step)
+    # holds each step's 1 / (B |tau_i|), B the minibatch's PPO_BATCH trajectories, so the sum is
+    # the mean over each trajectory's steps, then over trajectories (a long one counts once)
     return (weight * (pg * ~masked + KL_BETA * kl)).sum()                         # Eq. (11)
 
 
@@ -1009,10 +1046,11 @@ def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
             tr["rewards"] = outcome_rewards(tr)
         buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
     rewards, groups, dists = zip(*buffer)
-    # the REINFORCE++ row (--kernel constant --reward sparse) is REINFORCE++ exactly: one baseline,
-    # the mean return over the buffer's steps with the trajectory itself included (no
-    # leave-one-out), then the whitening, which cancels any constant baseline over the batch. Its
-    # returns take the run's gamma (the paper's 0.95; REINFORCE++'s libraries default to 1)
+    # the REINFORCE++ row (--kernel constant --reward sparse) takes REINFORCE++'s estimator
+    # exactly: one baseline, the mean return over the buffer's steps with the trajectory itself
+    # included (no leave-one-out), then the whitening, which cancels any constant baseline. Its
+    # returns take the run's gamma (the paper's 0.95; REINFORCE++'s libraries default to 1), and
+    # its objective is every row's: the KL in the loss (not in the reward), dual clip, ClipCov
     loo = not (cfg.kernel == "constant" and cfg.reward == "sparse")
     est = hapo_advantages(rewards, groups, len(trajs), cfg.kernel, cfg.sigma, cfg.gamma, loo, dists)
     A = est[0]  # est = (whitened A, G, V) of the new trajectories
@@ -1852,9 +1890,7 @@ def gather_ranks(items, everywhere=True):
         tdist.all_gather_object(parts, items)
     else:
         tdist.gather_object(items, parts if rank() == 0 else None, dst=0)
-    if parts[0] is None:
-        return None
-    return [x for p in parts for x in p]
+    return None if parts[0] is None else [x for p in parts for x in p]
 
 
 def all_cat(x):
@@ -1881,17 +1917,16 @@ def sync_grads(module):
 def broadcast_weights(module):
     if n_ranks() == 1:
         return
-    ps = list(module.parameters())
-    flat = torch.cat([p.data.ravel() for p in ps])
+    flat = nn.utils.parameters_to_vector(module.parameters())
     tdist.broadcast(flat, 0)
-    for p, v in zip(ps, flat.split([p.numel() for p in ps])):
-        p.data.copy_(v.view_as(p))
+    nn.utils.vector_to_parameters(flat, module.parameters())
 
 
 def apply_grads(policy, opt, loss):
     """One optimiser step on `loss` (imitation's and PPO's): the gradients summed over the ranks
     (each rank's loss is its share of the batch's), clipped to norm 1. Returns the norm before
-    clipping."""
+    clipping. Where we depart from the paper: it names no clipping; ours bounds every step (verl's
+    actor clips at 1.0 by default)."""
     opt.zero_grad()
     loss.backward()
     sync_grads(policy)
@@ -2320,18 +2355,15 @@ class RLMeter:
         """The update's metrics record; trained: the training kernel's (A, G, V) from rl_update."""
         cfg = self.cfg
         rewards, groups, dists = zip(*buffer)
-        est = {cfg.kernel: trained}
-        for k in KERNELS:
-            if k != cfg.kernel:
-                est[k] = hapo_advantages(rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma,
-                                         dists=dists)
         ve_by_kernel = {k: {} for k in KERNELS}
         for k in KERNELS:
-            for b, e in value_error(*est[k][1:]).items():
+            est = trained if k == cfg.kernel else hapo_advantages(
+                rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, dists=dists)
+            for b, e in value_error(*est[1:]).items():
                 ve_by_kernel[k][b] = float(e.mean()) if len(e) else None
                 self.ve[k][b][0] += e.sum()
                 self.ve[k][b][1] += len(e)
-        G = est[cfg.kernel][1]
+        G = trained[1]
         corr_t = correlation(G, [np.arange(len(g)) for g in G])
         corr_d = correlation(G, [t["dist"][:-1] for t in trajs])
         self.corr["timestep"].append(corr_t)
@@ -2356,14 +2388,10 @@ class RLMeter:
 
 
 def run_name(cfg):
-    name = f"rl-{cfg.kernel}"
-    if cfg.kernel in GAUSSIAN:
-        name += f"-s{cfg.sigma:g}"
-    if cfg.reward == "sparse":
-        name += "-sparse"
-    if cfg.seed:  # runs of other training seeds beside seed 0's
-        name += f"-seed{cfg.seed}"
-    return name
+    sigma = f"-s{cfg.sigma:g}" if cfg.kernel in GAUSSIAN else ""
+    sparse = "-sparse" if cfg.reward == "sparse" else ""
+    seed = f"-seed{cfg.seed}" if cfg.seed else ""  # runs of other training seeds beside seed 0's
+    return f"rl-{cfg.kernel}{sigma}{sparse}{seed}"
 
 
 def kernel_name(kernel, sigma):
@@ -2993,15 +3021,13 @@ def stage_bench(cfg, device):
     print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in turns))
     print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
     print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
-    # 3. imitation steps per second, and the share of this machine's matmul rate they reach
+    # 3. imitation steps per second, on batches drawn as training draws them
     demos = [demonstrate(TRAIN_SEEDS + k) for k in range(BENCH_DEMOS)]
     demos = attach_features(policy, demos, cfg.delta)
     il = imitation_rate(policy, demos, cfg, 2 * BENCH_SECONDS)
     print(f"imitation: {il['steps_per_s']:.2f} steps/s (batches of {cfg.batch} drawn as training "
           f"draws them, {il['tokens_per_step']:.0f} tokens a step, one process, "
-          f"{torch.get_num_threads()} threads): {il['gflops']:.1f} GFLOP/s by a hand count, "
-          f"{100 * il['matmul_share']:.0f} % of this machine's float32 matmul rate "
-          f"({il['matmul_gflops']:.0f} GFLOP/s)")
+          f"{torch.get_num_threads()} threads)")
     # 4. pruning: tokens kept on demonstrations, latency at the most turns, SR of the SFT checkpoint
     n_eval = min(cfg.eval_episodes, 100)
     feats = [d["feats"] for d in demos[:10]]
@@ -3025,30 +3051,9 @@ def stage_bench(cfg, device):
                                 threads=torch.get_num_threads()))
 
 
-def matmul_gflops(device, n=1024, seconds=2.0):
-    """This machine's float32 matmul rate (GFLOP/s): the ceiling a step's matmuls could reach."""
-    from torch.utils import benchmark
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-    timer = benchmark.Timer("a @ b", globals=dict(a=a, b=b), num_threads=torch.get_num_threads())
-    return 2 * n ** 3 / timer.blocked_autorange(min_run_time=seconds).median / 1e9
-
-
-def il_flops(policy, batch):
-    """One imitation step's FLOPs, counted by hand on valid tokens (FlopCounterMode would count the
-    padding): per block 24 L d^2 linear, 2 L^2 d attention; backward twice forward."""
-    d, n_layers = policy.dims["d_model"], policy.dims["layers"]
-    flops = 0.0
-    for e in batch:
-        n_vis = float(e["keep"].sum())
-        L = 1 + n_vis + len(e["actions"])
-        flops += n_layers * (24 * L * d * d + 2 * L * L * d)
-        flops += 2 * n_vis * (FEAT * d + d * d) + 2 * L * d * (len(ACTIONS) + 1)
-    return 3 * flops
-
-
 def imitation_rate(policy, demos, cfg, seconds):
     """Imitation steps per second of a copy of policy on batches drawn as training draws them, and
-    their hand-counted FLOP rate against this machine's matmul rate."""
+    the valid tokens a step."""
     policy = copy.deepcopy(policy)
     opt = torch.optim.AdamW(policy.trainable(), lr=1e-4)
     lengths = [len(d["actions"]) for d in demos]
@@ -3056,18 +3061,14 @@ def imitation_rate(policy, demos, cfg, seconds):
     batches = [[demos[i] for i in sampler(cfg.batch)] for _ in range(1000)]
     for b in batches[:2]:  # warm-up
         il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
-    n, tokens, flops = 0, 0, 0.0
+    n, tokens = 0, 0
     t0 = time.perf_counter()  # by hand, not torch.utils.benchmark: each step has its own batch
     while time.perf_counter() - t0 < seconds and 2 + n < len(batches):
         b = batches[2 + n]
         il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
         tokens += sum(1 + int(d["keep"].sum()) + len(d["actions"]) for d in b)  # valid tokens
-        flops += il_flops(policy, b)
         n += 1
-    wall = time.perf_counter() - t0
-    peak = matmul_gflops(policy.device, seconds=seconds / 5)
-    return dict(steps_per_s=n / wall, tokens_per_step=tokens / n, gflops=flops / wall / 1e9,
-                matmul_gflops=peak, matmul_share=flops / wall / 1e9 / peak)
+    return dict(steps_per_s=n / (time.perf_counter() - t0), tokens_per_step=tokens / n)
 
 
 # ---------------------------------------------------------------- the CLI
@@ -3094,9 +3095,7 @@ def parse_args(argv=None):
             choices=f.metadata["choices"], help=f.metadata["help"])
     cfg = Config(**vars(p.parse_args(argv)))
     for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
-        v = getattr(cfg, f.name)
-        lo = f.metadata["lo"]
-        hi = f.metadata["hi"]
+        v, lo, hi = getattr(cfg, f.name), f.metadata["lo"], f.metadata["hi"]
         flag = "--" + f.name.replace("_", "-")
         if isinstance(v, float) and not math.isfinite(v):
             p.error(f"{flag} {v} must be a finite number")

@@ -1,6 +1,8 @@
 """Tests for longnav.py: each states a claim of the paper or of the design and checks it against an
 independent expectation (hand-built layouts, pymunk's own queries, reference estimators written
-here from their definitions in the papers), never against the function under test."""
+here from their definitions in the papers), never against the function under test. In
+longnav.py's order: the task, the rollout, HAPO, training, then the world and the machinery. The
+suite runs on the CPU wherever it runs; the CUDA checks alone choose CUDA."""
 import copy
 import dataclasses
 import json
@@ -21,6 +23,1128 @@ import torch
 
 import longnav as L
 
+
+# ============================================================ 1. the task (Sec. III-A)
+# NavEnv against the formulas: the dense reward, success and SPL along a walk made here, the
+# step budget, bad actions; the held-out set's horizon bins and houses.
+def _walk_to_goal(seed):
+    env = L.NavEnv()
+    env.reset(seed)
+    d, pos, rewards, done = [env.d], [env.body.pos], [], False
+    while not done:
+        a = L.greedy_action(env.body, env.grid, env.goal, 0.5)
+        _, r, te, tr, info = env.step(a)
+        d.append(float(env.grid.lookup(env.goal, [env.body.pos])[0]))
+        pos.append(env.body.pos)
+        rewards.append(r)
+        done = te or tr
+    return env, np.array(d), np.array(pos), np.array(rewards), info
+
+
+def test_reward_and_spl_match_the_formulas():
+    env, d, pos, rewards, info = _walk_to_goal(1_000_031)
+    assert info["success"] and d[-1] <= L.SUCCESS_M
+    p = np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()          # path actually walked
+    l = d[0] - L.SUCCESS_M                                           # shortest path into the region
+    spl = l / max(p, l)
+    assert info["spl"] == pytest.approx(spl, rel=1e-9) and 0 < spl <= 1
+    expect = -(d[1:] - d[:-1]) - 0.01
+    expect[-1] += 2.5 * spl
+    np.testing.assert_allclose(rewards, expect, atol=1e-9)
+    # telescoping: the return is the progress made, minus the slack, plus the bonus
+    assert rewards.sum() == pytest.approx(d[0] - d[-1] - 0.01 * len(rewards) + 2.5 * spl)
+
+
+def test_stop_outside_the_success_region_fails():
+    env = L.NavEnv()
+    obs, info = env.reset(1_000_032)
+    assert info["distance"] > L.SUCCESS_M
+    _, r, te, tr, info = env.step(L.STOP)
+    assert te and not tr and not info["success"] and info["spl"] == 0
+    assert r == pytest.approx(-0.01)
+
+
+def test_truncation_at_the_step_budget():
+    env = L.NavEnv(max_steps=5)
+    env.reset(1_000_033)
+    for k in range(5):
+        _, r, te, tr, info = env.step(L.LEFT)
+    assert tr and not te and not info["success"] and r == pytest.approx(-0.01)
+
+
+def test_bad_actions_and_steps_after_the_end_raise_clear_errors():
+    env = L.NavEnv()
+    env.reset(1_000_034)
+    for bad in (4, -1, "MOVE_FORWARD", 1.0, None):
+        with pytest.raises(ValueError, match="action must be"):
+            env.step(bad)
+    env.step(L.STOP)
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        env.step(L.FORWARD)
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        L.NavEnv().step(L.FORWARD)
+
+
+def test_reward_stays_finite_where_the_grid_sees_no_free_cell():
+    env = L.NavEnv()
+    env.reset(1_000_917)
+    # a 0.45 m gap between furniture, found by a random walk
+    x, y = 15.592506350946113, 6.989926641600181
+    assert np.isinf(env.grid.lookup(env.goal, [(x, y)])[0])
+    env.body.place(x, y, 0)
+    _, r, *_ = env.step(L.LEFT)
+    assert r == pytest.approx(-0.01) and np.isfinite(env.d)
+
+
+def test_default_evaluation_set_covers_the_three_horizon_bins():
+    bins = [L.horizon_bin(L.episode(s)[5]) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 200)]
+    share = {b: bins.count(b) / len(bins) for b in ("<50", "50-200", ">200")}
+    assert share[">200"] >= 0.15 and share["<50"] >= 0.1 and share["50-200"] >= 0.3, share
+    def house(seed):  # an episode's house is the first draw of its seed's generator
+        return L.make_house(np.random.default_rng(seed))
+    assert house(L.EVAL_SEEDS + 7) == L.episode(L.EVAL_SEEDS + 7)[0]
+    train = {house(s) for s in range(L.TRAIN_SEEDS, L.TRAIN_SEEDS + 20)}
+    assert not train & {house(s) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 20)}
+
+
+# ============================================================ 2. the rollout (Sec. III-B, IV-A)
+# The multi-turn policy against its plain form, the cached rollout against one causal pass,
+# pruning against Eq. (6) written out, the sampler against pi, RoPE's relative scores.
+
+# ------------------------------------------------------------ policy, KV cache (Eq. 2, 7)
+def _walker(seed=0, stop=-3.0):
+    """An untrained policy that seldom stops, so rollouts are long and ragged."""
+    torch.manual_seed(seed)
+    pol = L.Policy()
+    with torch.no_grad():
+        pol.head.bias[L.STOP] = stop
+    return pol
+
+
+def _onepass_logp(pol, eps):
+    with torch.no_grad():
+        logits, is_act, _ = pol(eps)
+    logits, is_act = logits.cpu(), is_act.cpu()
+    acts = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
+    return torch.log_softmax(logits[is_act], -1).gather(1, acts[:, None])[:, 0]
+
+
+def test_policy_step_computes_the_plain_conversation_at_every_step():
+    """Eq. (2) and (7) plainly (Policy.conversation: the growing list of tokens, one causal pass
+    over all of it each step) give the logits the cached, batched, padded Policy.step gives as
+    the rollout drives it: seven episodes on three rows, each row taking the next episode when its
+    own ends, often in the same house (rows reused), with pruning on. The two share the
+    transformer's weights and blocks: what this checks is the cache, its masks and positions, the
+    padding and the rows' resets."""
+    pol = _walker(5)
+    calls, real = [], pol.step
+
+    def step(cache, feats, prev, t, keep, cat, live):
+        logits = real(cache, feats, prev, t, keep, cat, live)
+        calls.append((t.clone(), live.clone(), logits))
+        return logits
+    pol.step = step
+    eps = L.rollout(pol, [1_000_530] * 4 + [1_000_531] * 3, range(7), 45, L.Config().delta,
+                    rows=3, record=True)
+    assert len({len(e["actions"]) for e in eps}) >= 3
+    assert 0.2 < np.mean(np.concatenate([e["keep"][1:].ravel() for e in eps])) < 0.9
+    got, row, started = [[] for _ in eps], [None] * 3, 0
+    for t, live, logits in calls:  # a row at t = 0 has taken the next episode, in row order
+        for r in np.flatnonzero(live):
+            if t[r] == 0:
+                row[r], started = started, started + 1
+            got[row[r]].append(logits[r])
+    for e, g in zip(eps, got):
+        plain = pol.conversation(e["feats"], e["keep"], e["actions"], e["cat"])
+        torch.testing.assert_close(torch.stack(g), plain, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("delta", [0.995, 1.0])
+def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
+    pol = _walker()
+    eps = [L.rollout(pol, [1_000_500 + i], [i], n, delta, record=True)[0]
+           for i, n in enumerate([9, 31, 40])]
+    batch = L.rollout(
+        pol, [1_000_500 + i for i in range(6)], range(6), 40, delta, rows=3, record=True
+    )
+    for group in (eps, batch):
+        assert len({len(e["actions"]) for e in group}) >= 2                   # ragged
+        rec = torch.as_tensor(np.concatenate([e["logp"] for e in group])).float()
+        assert (_onepass_logp(pol, group) - rec).abs().max() < 1e-5
+    kept = np.concatenate([e["keep"][1:].ravel() for e in eps])
+    assert (kept.all() if delta == 1.0 else kept.mean() < 0.9)
+
+
+def test_the_padded_pass_for_gpus_gives_the_per_episode_logits():
+    """On CUDA a minibatch is one padded, masked pass; on a CPU one causal pass per episode. Both
+    must read the same logits at every action token of a ragged batch."""
+    pol = _walker(4)
+    eps = L.rollout(
+        pol, [1_000_520 + i for i in range(5)], range(5), 35, L.Config().delta, rows=5, record=True
+    )
+    assert len({len(e["actions"]) for e in eps}) >= 3
+    with torch.no_grad():
+        (a, ia, sa), (b, ib, sb) = pol(eps, padded=False), pol(eps, padded=True)
+    assert torch.equal(ia, ib)
+    assert (a[ia] - b[ib]).abs().max() < 1e-5 and (sa[ia] - sb[ib]).abs().max() < 1e-5
+
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+@needs_cuda
+def test_on_cuda_the_default_padded_pass_gives_the_cpu_per_episode_logits():
+    """What a GPU run trains on: the default forward on CUDA (one padded pass) reads the logits the
+    CPU's per-episode passes read, on a ragged batch of recorded episodes at the default delta."""
+    pol = _walker(4)
+    eps = L.rollout(pol, [1_000_520 + i for i in range(5)], range(5), 35, 0.995, rows=5,
+                    record=True)
+    assert len({len(e["actions"]) for e in eps}) >= 3
+    with torch.no_grad():
+        a, ia, sa = pol(eps, padded=False)
+        b, ib, sb = copy.deepcopy(pol).cuda()(eps)
+    ib = ib.cpu()
+    assert torch.equal(ia, ib)
+    assert (a[ia] - b.cpu()[ib]).abs().max() < 1e-4
+    assert (sa[ia] - sb.cpu()[ib]).abs().max() < 1e-4
+
+
+@needs_cuda
+def test_a_cuda_rollout_records_the_log_probs_of_its_own_forward_pass():
+    pol = _walker().cuda()
+    eps = L.rollout(pol, [1_000_500 + i for i in range(6)], range(6), 40, 0.995, rows=3,
+                    record=True)
+    assert len({len(e["actions"]) for e in eps}) >= 2
+    rec = torch.as_tensor(np.concatenate([e["logp"] for e in eps])).float()
+    assert (_onepass_logp(pol, eps) - rec).abs().max() < 1e-4
+
+
+def test_recorded_features_are_the_encoders_features_of_the_replayed_frames():
+    """PPO reuses what the rollout computed: replaying the recorded actions in a fresh environment
+    renders the same frames, and the frozen encoder gives them the recorded features (to float
+    rounding: the rollout encodes a batch of its rows, here all frames at once)."""
+    pol = _walker(3)
+    eps = L.rollout(
+        pol, [1_000_510, 1_000_511, 1_000_512], [1, 2, 3], 30, L.Config().delta, rows=2, record=True
+    )
+    for ep in eps:
+        env = L.NavEnv(30)
+        frames = [env.reset(ep["seed"])[0]["rgb"]]
+        for a in ep["actions"][:-1]:
+            frames.append(env.step(int(a))[0]["rgb"])
+        np.testing.assert_allclose(
+            ep["feats"], pol.encode(np.stack(frames)).numpy(), rtol=0, atol=1e-5
+        )
+
+
+def test_rope_scores_depend_only_on_how_many_steps_apart():
+    torch.manual_seed(0)
+    # (B, S, heads, head_dim)
+    q, k = torch.randn(2, 1, 5, 2, 16).unbind(0)
+    pos_q, pos_k = torch.tensor([[0, 3, 3, 7, 40]]), torch.tensor([[1, 1, 9, 2, 300]])
+
+    def scores(pq, pk):
+        return torch.einsum("bshd,bshd->bsh", L.rope(q, pq), L.rope(k, pk))
+    plain = torch.einsum("bshd,bshd->bsh", q, k)
+    # t = 0: no rotation
+    assert torch.allclose(L.rope(q, torch.zeros_like(pos_q)), q)
+    # same step: as without
+    assert torch.allclose(scores(pos_q, pos_q), plain, atol=1e-5)
+    assert torch.allclose(scores(pos_q + 57, pos_k + 57), scores(pos_q, pos_k), atol=1e-4)
+    assert not torch.allclose(scores(pos_q, pos_k), scores(pos_q, pos_k + 1), atol=1e-2)
+
+
+# ------------------------------------------------------------ online token pruning (Eq. 6)
+@pytest.fixture(scope="module")
+def demos():
+    """40 demonstrations in training houses, for the tests that only read them."""
+    return [L.demonstrate(s) for s in range(1_000_300, 1_000_340)]
+
+
+def _features(frames, seed=0):
+    torch.manual_seed(seed)
+    return L.Policy().encode(frames).numpy()
+
+
+def _reference_masks(feats, delta):
+    """Eq. (6) written out: keep a token iff its max cosine to the kept tokens before is < delta."""
+    feats = feats / np.linalg.norm(feats, axis=-1, keepdims=True)
+    hist, masks = np.zeros((0, feats.shape[-1])), []
+    for t, f in enumerate(feats):
+        keep = np.ones(len(f), bool) if (t == 0 or delta >= 1) else (f @ hist.T).max(1) < delta
+        hist = np.concatenate([hist, f[keep]])
+        masks.append(keep)
+    return np.array(masks)
+
+
+def test_pruning_rule_first_frame_and_delta_one():
+    frames = _features(L.demonstrate(1_000_600)["frames"])
+    # batched together
+    ragged = [
+        frames,
+        _features(L.demonstrate(1_000_603)["frames"]),
+        frames[:7],
+        frames[::-1][:30].copy(),
+    ]
+    for delta in (0.9, L.Config().delta):
+        masks = L.prune_masks(ragged, delta, rows=3)
+        assert masks[0][0].all() and not masks[0].all()
+        for f, m in zip(ragged, masks):
+            assert np.array_equal(m, _reference_masks(f, delta))
+    assert all(m.all() for m in L.prune_masks(ragged, 1.0))
+    assert L.prune_masks([np.repeat(frames[:1], 5, 0)], 1.0)[0].all()      # even identical frames
+
+
+def test_a_future_frame_never_changes_an_earlier_mask(demos):
+    frames = max((d["frames"] for d in demos), key=len)
+    delta, k = L.Config().delta, len(frames) // 2
+    full = L.prune_masks([_features(frames)], delta)[0]
+    assert not full.all()
+    assert np.array_equal(L.prune_masks([_features(frames[:k])], delta)[0], full[:k])
+    changed = frames.copy()
+    changed[k:] = 255 - changed[k:]
+    assert np.array_equal(L.prune_masks([_features(changed)], delta)[0][:k], full[:k])
+
+
+def test_pruned_tokens_have_no_influence_on_any_output():
+    pol = _walker(1, stop=-8.0)
+    ep = L.rollout(pol, [1_000_602], [0], 40, L.Config().delta, record=True)[0]
+    assert not ep["keep"].all()
+    scribbled = dict(ep, feats=ep["feats"].copy())
+    rng = np.random.default_rng(0)
+    for t, p in zip(*np.nonzero(~ep["keep"])):
+        scribbled["feats"][t, p] = rng.normal(0, 3, L.FEAT)
+    np.testing.assert_allclose(_onepass_logp(pol, [scribbled]), _onepass_logp(pol, [ep]), atol=1e-6)
+    t, p = map(int, np.argwhere(ep["keep"][1:])[0])
+    # a kept token does count
+    scribbled["feats"][t + 1, p] *= -1
+    assert (_onepass_logp(pol, [scribbled]) - _onepass_logp(pol, [ep])).abs().max() > 1e-4
+
+
+def test_a_rollouts_recorded_masks_are_eq_6_with_rows_reused():
+    """Seven episodes on two rows, each house rolled out again and again (as RL's groups are): a
+    row's next episode starts from no pruning history, though it sees the same first frame."""
+    eps = L.rollout(_walker(5), [1_000_530] * 4 + [1_000_531] * 3, range(7), 45,
+                    L.Config().delta, rows=2, record=True)
+    assert len({len(e["actions"]) for e in eps}) >= 3
+    for ep in eps:
+        assert np.array_equal(ep["keep"], _reference_masks(ep["feats"], L.Config().delta))
+    assert not all(ep["keep"].all() for ep in eps)
+
+
+# ------------------------------------------------------------ sampling (Eq. 8)
+class _Tabled(L.Policy):
+    """A policy whose pi(. | s_t) is softmax(z), z = W[goal] + U[previous action] + c t: another
+    distribution in every row (goals, previous actions) and at every step (t)."""
+
+    def __init__(self):
+        super().__init__()
+        g = torch.Generator().manual_seed(11)
+        self.W = torch.randn(len(L.CATEGORIES), 4, generator=g)
+        self.U = torch.randn(len(L.ACTIONS) + 1, 4, generator=g)
+        self.c = torch.tensor([0.0, 0.02, -0.02, 0.01])
+        self.W[:, L.STOP] -= 2.5                                  # long episodes: few stops
+
+    def logits(self, cat, prev, t):
+        t = torch.as_tensor(t, dtype=torch.float32)[..., None]
+        return self.W[cat] + self.U[prev] + self.c * t
+
+    def step(self, cache, feats, prev, t, keep, cat, live):
+        return self.logits(cat, prev, t)
+
+
+def test_the_rollout_samples_each_row_from_its_own_pi():
+    """Eq. (8): each recorded draw is the inverse CDF, under its own row's and step's pi, at the
+    next uniform of the episode's own generator (seeded by its key), and its recorded log-prob is
+    log pi(a); pooled over every step of many episodes on 8 rows, the counts of the four actions
+    match the sum of the steps' probabilities (chi-square, 3 degrees of freedom)."""
+    pol = _Tabled()
+    seeds = [L.EVAL_SEEDS + i for i in range(40)]  # built (cached) by the evaluation set's check
+    eps = L.rollout(pol, seeds, range(40), 40, L.Config().delta, rows=8)
+    counts, expected = np.zeros(4), np.zeros(4)
+    for key, e in enumerate(eps):
+        prev = np.r_[L.START, e["actions"][:-1]]
+        t = np.arange(len(prev))
+        p = torch.log_softmax(pol.logits(e["cat"], torch.as_tensor(prev), t), -1).exp().numpy()
+        rng = np.random.default_rng(key)
+        for p_t, a, logp in zip(p, e["actions"], e["logp"]):
+            u, total, b = rng.random() * p_t.sum(), 0.0, 0
+            while b < 3 and total + p_t[b] < u:                # the first action reaching u
+                total += p_t[b]
+                b += 1
+            assert a == b and logp == pytest.approx(np.log(p_t[a]), abs=1e-6)
+        counts += np.bincount(e["actions"], minlength=4)
+        expected += p.sum(0)
+    assert counts.sum() > 500 and len({e["cat"] for e in eps}) >= 4
+    chi2 = (((counts - expected) ** 2) / expected).sum()
+    assert chi2 < 16.27                                       # p = 0.001 at 3 degrees of freedom
+
+
+# ============================================================ 3. HAPO (Sec. III-C, IV-B)
+# The estimator against Eq. (4)'s plain double loop and its limits; REINFORCE++, GRPO and RLOO
+# written here from their definitions (verl's), each as a special case, with why it holds.
+def ragged(rng, n, lo=1, hi=40, outcome=False):
+    lens = rng.integers(lo, hi, n)
+    if outcome:
+        return [np.r_[np.zeros(k - 1), rng.normal()] for k in lens]
+    return [rng.normal(size=k) for k in lens]
+
+
+def returns(r, gamma):
+    return np.array([sum(gamma ** (k - t) * r[k] for k in range(t, len(r))) for t in range(len(r))])
+
+
+def whiten(xs, unbiased=True):
+    """REINFORCE++ (verl): whiten over every step of the batch, var (N-1), eps 1e-8."""
+    flat = np.concatenate(xs)
+    var = flat.var(ddof=1 if unbiased else 0)
+    return [(x - flat.mean()) / np.sqrt(var + 1e-8) for x in xs]
+
+
+def test_discounted_returns():
+    r = np.array([1.0, -2.0, 0.5, 3.0])
+    np.testing.assert_allclose(L.discounted_returns(r, 0.9), returns(r, 0.9))
+
+
+@pytest.mark.parametrize("n_new", [12, 5])
+def test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus(n_new):
+    """REINFORCE++ (verl): A = whiten(G) over the batch's steps. Why: with K = 1 every sample
+    weighs alike, so Eq. (4)'s V without leave-one-out is one number for every step, the mean
+    return over all the buffer's steps (checked); A = G - V shifts every step by it, and the
+    whitening, which subtracts the batch's mean and divides by a spread no shift changes, cancels
+    any constant. With outcome rewards and gamma = 1 every G_t of a trajectory is its score s_i;
+    with one sample per trajectory and leave-one-out V_i = (S - s_i) / (n - 1) is affine in s_i,
+    so A is too, and the whitening cancels that as well."""
+    rng = np.random.default_rng(n_new)
+    R = ragged(rng, 12)
+    A, G, V = L.hapo_advantages(R, list(range(12)), n_new, "constant", gamma=0.95, loo=False)
+    every = np.concatenate([returns(r, 0.95) for r in R])        # the whole buffer's steps
+    for v in V:
+        np.testing.assert_allclose(v, every.mean(), atol=1e-12)
+    ref = whiten([returns(r, 0.95) for r in R[-n_new:]])
+    for a, b in zip(A, ref):
+        np.testing.assert_allclose(a, b, atol=1e-10)
+    # outcome rewards, outcome features, leave-one-out: the LOO baseline is affine in the score
+    R = ragged(rng, 12, outcome=True)
+    G = [returns(r, 1.0) for r in R]
+    A = whiten([g - v for g, v in zip(G[-n_new:], outcome_baseline(R, "constant", n_new, True))])
+    for a, b in zip(A, whiten(G[-n_new:])):
+        np.testing.assert_allclose(a, b, atol=1e-10)
+
+
+def test_leave_one_out_with_dense_rewards_is_not_reinforce_plus_plus():
+    rng = np.random.default_rng(3)
+    R = ragged(rng, 10)
+    A, _, _ = L.hapo_advantages(R, list(range(10)), 10, "constant", gamma=0.95, loo=True)
+    ref = whiten([returns(r, 0.95) for r in R])
+    assert max(np.abs(a - b).max() for a, b in zip(A, ref)) > 1e-3
+
+
+def test_the_reinforce_plus_plus_row_runs_reinforce_plus_plus(monkeypatch):
+    """--kernel constant --reward sparse trains on REINFORCE++'s advantages exactly (whitened
+    returns, no leave-one-out), from the second update on too, when the buffer holds more than the
+    new trajectories; HAPO's constant-kernel row (leave-one-out, dense) does not."""
+    rng = np.random.default_rng(0)
+
+    def rollout(policy, seeds, keys, *args, **kwargs):  # random trajectories, no simulator
+        lens = rng.integers(5, 30, len(seeds))
+        return [dict(seed=s, actions=np.ones(n, int), rewards=rng.normal(size=n),
+                     success=bool(rng.random() < 0.5), dist=rng.uniform(0, 9, n + 1))
+                for s, n in zip(seeds, lens)]
+    seen = {}
+
+    def ppo_update(policy, ref, opt, trajs, A, order, gen):
+        seen.update(trajs=trajs, A=A)
+        return []
+    monkeypatch.setattr(L, "rollout", rollout)
+    monkeypatch.setattr(L, "ppo_update", ppo_update)
+    for reward, exact in (("sparse", True), ("dense", False)):
+        cfg = L.parse_args(["--kernel", "constant", "--reward", reward, "--ranks", "1"])
+        buffer = deque(maxlen=L.BUFFER)
+        for u in (1, 2):
+            L.rl_update(None, None, None, cfg, buffer, u, np.random.default_rng(u), None)
+            assert len(buffer) == u * L.ROLLOUT_BATCH
+            ref = whiten([returns(t["rewards"], cfg.gamma) for t in seen["trajs"]])
+            gap = max(np.abs(a - b).max() for a, b in zip(seen["A"], ref))
+            assert gap < 1e-10 if exact else gap > 1e-3
+
+
+def grpo(scores, groups):
+    """verl compute_grpo_outcome_advantage: (s - mean_g) / (std_g + 1e-6), unbiased std; a group of
+    one has mean 0 and std 1."""
+    out = np.zeros(len(scores))
+    for g in set(groups):
+        idx = [i for i, x in enumerate(groups) if x == g]
+        s = np.array([scores[i] for i in idx])
+        mean, std = (0.0, 1.0) if len(s) == 1 else (s.mean(), s.std(ddof=1))
+        out[idx] = (s - mean) / (std + 1e-6)
+    return out
+
+
+def outcome_baseline(R, kernel, n_new, loo, groups=None):
+    """longnav's baseline with one regression sample per trajectory, its return G_0 (gamma 1)."""
+    feat, K = L.kernel_features(kernel, None, [len(r) for r in R], groups)
+    return L.baseline([returns(r, 1.0) for r in R], feat, K, n_new, loo=loo, outcome=True)
+
+
+def test_trajectory_kernel_outcome_no_loo_group_norm_is_grpo():
+    """GRPO (verl): (s - mean_g) / (std_g + 1e-6) over each group's scores. Why: the trajectory
+    kernel weighs 1 within a group and 0 across, so with one outcome sample per trajectory and no
+    leave-one-out Eq. (4)'s V is the mean score of the trajectory's group, itself included
+    (checked); group_standardise then subtracts the group's mean of A = s - V, which is 0, and
+    divides by its spread, which is the scores' own. A trajectory alone in its group is its own
+    baseline: A = 0."""
+    rng = np.random.default_rng(4)
+    groups = [0, 0, 0, 0, 1, 1, 1, 2, 3, 3]
+    R = ragged(rng, len(groups), outcome=True)
+    R[5] = R[4] * 1.0                                # ties are fine
+    V = outcome_baseline(R, "trajectory", len(R), False, groups)
+    for v, g in zip(V, groups):
+        mean = np.mean([r.sum() for r, h in zip(R, groups) if h == g])
+        np.testing.assert_allclose(v, mean, atol=1e-12)
+    A = L.group_standardise([returns(r, 1.0) - v for r, v in zip(R, V)], groups)
+    ref = grpo([r.sum() for r in R], groups)
+    for a, b, r, g in zip(A, ref, R, groups):
+        # documented difference: 0, not verl's raw score
+        lone = groups.count(g) == 1
+        np.testing.assert_allclose(a, np.full(len(r), 0.0 if lone else b), atol=1e-9)
+    same = [np.r_[np.zeros(3), 2.0] for _ in range(3)]  # all-equal group: zero advantage
+    V = outcome_baseline(same, "trajectory", 3, False, [7, 7, 7])
+    A = L.group_standardise([returns(r, 1.0) - v for r, v in zip(same, V)], [7, 7, 7])
+    assert all(np.all(a == 0) for a in A)
+
+
+def test_trajectory_kernel_outcome_loo_no_norm_is_rloo():
+    """RLOO (verl): each score minus the mean of the others' in its group. Why: with leave-one-out
+    the trajectory kernel's sums run over the group's other members alone, so V is that mean, and
+    no normalisation follows; it is n / (n - 1) times the score's distance from the group's mean.
+    A trajectory alone in its group has no other sample: V = 0, its score passes through."""
+    rng = np.random.default_rng(5)
+    groups = [0, 0, 0, 1, 1, 2]
+    R = ragged(rng, len(groups), outcome=True)
+    s = np.array([r.sum() for r in R])
+    V = outcome_baseline(R, "trajectory", len(R), True, groups)
+    A = [returns(r, 1.0) - v for r, v in zip(R, V)]
+    for i, a in enumerate(A):
+        others = [s[j] for j in range(len(s)) if groups[j] == groups[i] and j != i]
+        # a group of one passes through (verl)
+        expect = s[i] - np.mean(others) if others else s[i]
+        np.testing.assert_allclose(a, expect, atol=1e-10)
+        if others:
+            n = len(others) + 1
+            assert expect == pytest.approx(
+                n
+                / (n - 1)
+                * (s[i] - s[[j for j in range(len(s)) if groups[j] == groups[i]]].mean())
+            )
+
+
+def naive_baseline(R, gamma, sigma, feature=lambda i, t: t):
+    """Eq. (4) with a Gaussian kernel over a step's feature (default: its time step), as a plain
+    loop over (i, t, j, t')."""
+    G = [returns(r, gamma) for r in R]
+    V = []
+    for i, gi in enumerate(G):
+        v = []
+        for t in range(len(gi)):
+            num = den = 0.0
+            for j, gj in enumerate(G):
+                if j == i:
+                    continue
+                for tp in range(len(gj)):
+                    k = math.exp(-(feature(i, t) - feature(j, tp)) ** 2 / (2 * sigma ** 2))
+                    num, den = num + k * gj[tp], den + k
+            v.append(num / den)
+        V.append(np.array(v))
+    return G, V
+
+
+def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
+    rng = np.random.default_rng(6)
+    R = ragged(rng, 7, hi=25)
+    G_ref, V_ref = naive_baseline(R, 0.9, 4.0)
+    A, G, V = L.hapo_advantages(R, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True)
+    A_ref = whiten([gr - vr for gr, vr in zip(G_ref, V_ref)])
+    for a, g, v, gr, vr, ar in zip(A, G, V, G_ref, V_ref, A_ref):
+        np.testing.assert_allclose(v, vr, atol=1e-10)
+        np.testing.assert_allclose(g, gr, atol=1e-10)
+        np.testing.assert_allclose(a, ar, atol=1e-10)
+    R2 = [r.copy() for r in R]
+    R2[3] = R2[3] * 10 + 5                           # trajectory 3's own returns change ...
+    _, _, V2 = L.hapo_advantages(R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9)
+    np.testing.assert_allclose(V2[3], V[3], atol=1e-10)    # ... its baseline does not
+    assert np.abs(V2[0] - V[0]).max() > 1e-6               # the others' do
+
+
+def test_a_step_far_from_every_other_sample_keeps_its_kernel_regression():
+    """One 350-step rollout among short ones (sigma = 30): its late steps' baselines are tiny
+    weighted sums, still Eq. (4), not 0; leaving itself out loses no precision there."""
+    rng = np.random.default_rng(8)
+    R = ragged(rng, 5, lo=20, hi=40) + [rng.normal(size=350)]
+    G_ref, V_ref = naive_baseline(R, 0.95, 30.0)
+    _, _, V = L.hapo_advantages(R, list(range(6)), 1, "timestep", sigma=30.0)
+    np.testing.assert_allclose(V[0], V_ref[-1], rtol=1e-9, atol=1e-12)
+    assert np.all(V[0][300:] != 0)
+
+
+def test_distance_kernel_regresses_on_the_steps_still_to_walk():
+    rng = np.random.default_rng(16)
+    R = ragged(rng, 6, hi=20)
+    # geodesic distance before each step, and at the end
+    D = [rng.uniform(0, 12, len(r) + 1) for r in R]
+    G_ref, V_ref = naive_baseline(R, 0.9, 5.0, lambda i, t: round(D[i][t] / 0.25))
+    A, G, V = L.hapo_advantages(R, list(range(6)), 6, "distance", sigma=5.0, gamma=0.9, dists=D)
+    A_ref = whiten([gr - vr for gr, vr in zip(G_ref, V_ref)])
+    for a, v, vr, ar in zip(A, V, V_ref, A_ref):
+        np.testing.assert_allclose(v, vr, atol=1e-10)
+        np.testing.assert_allclose(a, ar, atol=1e-10)
+    with pytest.raises(ValueError, match="dists"):
+        L.hapo_advantages(R, list(range(6)), 6, "distance")
+
+
+def test_timestep_kernel_limits():
+    rng = np.random.default_rng(7)
+    R = ragged(rng, 8, lo=5, hi=30)
+    wide = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e7, gamma=0.95)[2]
+    const = L.hapo_advantages(R, list(range(8)), 8, "constant", gamma=0.95)[2]
+    for a, b in zip(wide, const):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    narrow = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e-2, gamma=0.95)[2]
+    G = [returns(r, 0.95) for r in R]
+    for i, v in enumerate(narrow):
+        for t in range(len(v)):
+            others = [g[t] for j, g in enumerate(G) if j != i and len(g) > t]
+            if others:
+                assert v[t] == pytest.approx(np.mean(others), abs=1e-9)
+
+
+def test_degenerate_buffers_give_finite_documented_values():
+    one = [np.array([1.0, 2.0, -1.0])]
+    A, G, V = L.hapo_advantages(one, [0], 1, "timestep")
+    np.testing.assert_allclose(V[0], 0.0)                      # nobody to leave out to: no baseline
+    np.testing.assert_allclose(G[0], returns(one[0], 0.95))
+    assert np.all(np.isfinite(A[0]))
+    same = [np.r_[np.zeros(k - 1), 1.0] for k in (2, 4, 7, 4, 9)]   # gamma = 1: every G_t is 1
+    A, _, _ = L.hapo_advantages(same, list(range(5)), 5, "timestep", gamma=1.0)
+    assert all(np.allclose(a, 0, atol=1e-6) for a in A)          # equal returns: zero advantage
+    short = [np.array([x]) for x in (1.0, -1.0, 3.0)]
+    A, _, V = L.hapo_advantages(short, [0, 1, 2], 3, "timestep")
+    np.testing.assert_allclose([v[0] for v in V], [1.0, 2.0, 0.0])
+    assert all(np.all(np.isfinite(a)) for a in A)
+    # steps only one trajectory reached
+    lone = [np.ones(3), np.ones(300)]
+    A, _, V = L.hapo_advantages(lone, [0, 1], 2, "timestep", sigma=1.0)
+    assert np.all(np.isfinite(V[1])) and np.all(np.isfinite(A[1])) and V[1][-1] == 0.0
+
+
+# ============================================================ 4. training (Sec. IV-C)
+# Imitation (Eq. 10) and its length-balanced sampler; the PPO objective (Eq. 11) against autograd
+# of its plain form, its clips, KL and ClipCov; then tiny runs of the two stages.
+
+# ------------------------------------------------------------ imitation (Eq. 10)
+def test_il_loss_counts_only_action_positions():
+    pol = _walker(2)
+    eps = L.rollout(pol, [1_000_700, 1_000_701], [0, 1], 20, L.Config().delta, record=True)
+    logits, is_act, _ = pol(eps)
+    targets = torch.zeros(is_act.shape, dtype=torch.long)
+    targets[is_act] = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
+    base = L.il_loss(logits, targets, is_act)
+    other = targets.clone()
+    other[~is_act] = torch.randint(0, 4, (int((~is_act).sum()),))
+    assert L.il_loss(logits, other, is_act).item() == base.item()
+    other[is_act] = (other[is_act] + 1) % 4
+    assert L.il_loss(logits, other, is_act).item() != pytest.approx(base.item())
+    ref = -torch.log_softmax(logits[is_act], -1).gather(1, targets[is_act][:, None]).mean()
+    assert base.item() == pytest.approx(ref.item(), rel=1e-6)
+
+
+def test_instruction_check_measures_p_stop_under_right_and_wrong_goals():
+    """With the blocks silenced (zero output projections), the action token's logits are
+    head(LN(D(a_{t-1}) + goal + slot)) by hand: a goal-dependent STOP bias is what the check reads.
+    """
+    torch.manual_seed(0)
+    pol = L.Policy()
+    with torch.no_grad():
+        for blk in pol.blocks:
+            for lin in (blk.proj, blk.mlp[2]):
+                lin.weight.zero_(), lin.bias.zero_()
+        pol.instr.weight.copy_(torch.randn(len(L.CATEGORIES), 64) * 3)
+    cfg = L.Config(delta=1.0)
+    got = L.instruction_check(pol, cfg, n=4)
+    demos = [L.demonstrate(L.CHECK_SEEDS + i) for i in range(4)]
+    p = []
+    with torch.no_grad():
+        for shift in range(6):
+            ps = []
+            for d in demos:
+                t = np.flatnonzero(d["actions"] == L.STOP)
+                prev = np.where(t > 0, d["actions"][t - 1], L.START)
+                x = (
+                    pol.act.weight[prev]
+                    + pol.instr.weight[(d["cat"] + shift) % 6]
+                    + pol.slot.weight[pol.slot_act]
+                )
+                ps += torch.softmax(pol.head(pol.ln(x))[:, :4], -1)[:, L.STOP].tolist()
+            p.append(np.mean(ps))
+    assert got["right"] == pytest.approx(p[0], rel=1e-4) and got["wrong"] == pytest.approx(
+        np.mean(p[1:]), rel=1e-4
+    )
+    assert abs(got["right"] - got["wrong"]) > 1e-3  # the goal does change it here
+
+
+def test_length_balanced_sampler_flattens_the_length_histogram():
+    """The appendix's uniform sampling over lengths 0-400: every 50-step bin below 400 as often,
+    a longer demonstration never; random sampling follows the data."""
+    rng = np.random.default_rng(0)
+    lengths = np.r_[
+        rng.integers(1, 50, 800), rng.integers(50, 150, 150), rng.integers(150, 400, 50),
+        rng.integers(400, 501, 30),
+    ]
+    bins = lengths // 50
+    share = lambda idx: np.bincount(bins[idx], minlength=bins.max() + 1) / len(idx)
+    uniform = share(L.LengthSampler(lengths, "uniform", np.random.default_rng(1))(20_000))
+    raw = share(L.LengthSampler(lengths, "random", np.random.default_rng(1))(20_000))
+    assert np.all(uniform[8:] == 0)                                  # 400 steps or more: never
+    target = 1 / 8
+    assert np.abs(uniform[:8] - target).max() < 0.2 * target
+    assert raw[0] > 0.7 and raw[8:].sum() > 0.02 and np.abs(raw - target).max() > 3 * target
+
+
+def test_uniform_sampling_with_no_short_demonstration_is_one_clear_line():
+    with pytest.raises(SystemExit, match="no demonstration is shorter than 400 steps"):
+        L.LengthSampler([450, 500], "uniform", np.random.default_rng(0))
+    assert len(L.LengthSampler([450, 500], "random", np.random.default_rng(0))(3)) == 3
+
+
+# ------------------------------------------------------------ the objective (Eq. 11)
+def _ppo_inputs(seed, n=64, trajs=4):
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(n, 4, generator=g, requires_grad=True)
+    actions = torch.randint(0, 4, (n,), generator=g)
+    adv = torch.randn(n, generator=g)
+    lens = np.array_split(np.arange(n), trajs)
+    weight = torch.cat([torch.full((len(x),), 1 / (trajs * len(x))) for x in lens])
+    return logits, actions, adv, weight
+
+
+def _ppo_loss(logits, actions, old, adv, ref, weight, gen=None, cov_ratio=L.COV_RATIO):
+    """The objective of one process: ppo_terms, ClipCov over the same steps, the weighted sum."""
+    pg, kl, steps = L.ppo_terms(logits, actions, old, adv, ref)
+    frozen = L.clipcov(steps, gen, cov_ratio)
+    return L.ppo_loss(pg, kl, weight, frozen), L.ppo_stats(steps, frozen)
+
+
+def test_at_theta_old_the_gradient_is_the_plain_policy_gradient():
+    logits, actions, adv, weight = _ppo_inputs(0)
+    logp_all = torch.log_softmax(logits, -1)
+    old = logp_all.gather(1, actions[:, None])[:, 0].detach()
+    loss, _ = _ppo_loss(logits, actions, old, adv, logp_all.detach(), weight, cov_ratio=0)
+    (g,) = torch.autograd.grad(loss, logits)
+    # Eq. (11)
+    pg = -(weight * adv * torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]).sum()
+    (g_ref,) = torch.autograd.grad(pg, logits)
+    torch.testing.assert_close(g, g_ref, atol=1e-7, rtol=1e-5)
+
+
+def _single(ratio, a, cov_ratio=0):
+    logit = torch.zeros(1, 4, requires_grad=True)
+    logp = torch.log_softmax(logit, -1)[0, 1].detach()
+    old = logp - math.log(ratio)
+    loss, s = _ppo_loss(
+        logit,
+        torch.tensor([1]),
+        old[None],
+        torch.tensor([a]),
+        torch.log_softmax(logit, -1).detach(),
+        torch.ones(1),
+        cov_ratio=cov_ratio,
+    )
+    (g,) = torch.autograd.grad(loss, logit)
+    return loss.item(), g.abs().sum().item(), s
+
+
+def test_clip_bounds_are_asymmetric():
+    assert _single(1.25, 1.0)[1] > 0 and _single(1.30, 1.0)[1] == 0          # upper bound 1 + 0.28
+    assert _single(1.30, 1.0)[0] == pytest.approx(-1.28, abs=1e-6)
+    assert _single(0.85, -1.0)[1] > 0 and _single(0.75, -1.0)[1] == 0          # lower bound 1 - 0.2
+    assert _single(0.75, -1.0)[0] == pytest.approx(0.8, abs=1e-6)
+
+
+def test_dual_clip_caps_the_loss_of_negative_advantages():
+    loss, grad, _ = _single(10.0, -0.5)
+    assert loss == pytest.approx(3 * 0.5, abs=1e-6) and grad == 0              # not 10 * 0.5
+    # below the cap: unclipped
+    assert _single(2.0, -0.5)[0] == pytest.approx(2.0 * 0.5, abs=1e-6)
+    # positive A: ordinary clip
+    assert _single(10.0, 0.5)[0] == pytest.approx(-1.28 * 0.5, abs=1e-6)
+
+
+def _one_step_grad(ratio, a):
+    """The gradient of -A rho at one step (the unclipped surrogate), by autograd: the reference."""
+    logit = torch.zeros(1, 4, requires_grad=True)
+    logp = torch.log_softmax(logit, -1)[0, 1]
+    old = logp.detach() - math.log(ratio)
+    (g,) = torch.autograd.grad(-a * torch.exp(logp - old), logit)
+    return g.abs().sum().item()
+
+
+def test_the_dual_clip_and_clipcov_together():
+    """Where the clips meet. The lower clip binds only A < 0, so A > 0 with rho < 0.8 keeps the full
+    gradient of -A rho; the upper clip binds only A > 0, so for A < 0 and 1.28 < rho < 3 the loss is
+    -A rho with its gradient, and past rho = 3 the dual clip makes it the constant -3 A. ClipCov's
+    candidates are the steps the PPO clip did not clip (as verl decides), which a dual-capped
+    step is not: it can be chosen, and choosing it changes no gradient (it has none), so the two
+    never act on the same step's gradient."""
+    for ratio, a in ((0.6, 1.0), (0.75, 2.0), (1.5, -1.0), (2.9, -0.5)):
+        loss, grad, _ = _single(ratio, a)
+        assert loss == pytest.approx(-a * ratio, abs=1e-6)
+        assert grad == pytest.approx(_one_step_grad(ratio, a), rel=1e-5) and grad > 0
+    # three steps: 0 dual-capped (A < 0, rho 5), 1 clipped by the upper bound (A > 0, rho 1.5),
+    # 2 unclipped (rho 1); 0 and 1 have covariance 1.9 (in ClipCov's (1, 5)), 2 near 0, so step 0
+    # is the one candidate
+    logits = torch.log(torch.tensor([[0.1, 0.3, 0.3, 0.3], [0.7, 0.1, 0.1, 0.1],
+                                     [0.25, 0.25, 0.25, 0.25]]))
+    logits.requires_grad_(True)
+    actions = torch.tensor([0, 0, 0])
+    logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
+    old = logp - torch.log(torch.tensor([5.0, 1.5, 1.0]))
+    adv = torch.tensor([-2.0, 2.0, 0.1])
+    ref = torch.log_softmax(logits, -1).detach()
+    pg, kl, steps = L.ppo_terms(logits, actions, old, adv, ref)
+    assert steps.clipped.tolist() == [0.0, 1.0, 0.0]                # step 0 is not PPO-clipped
+    frozen = L.clipcov(steps, torch.Generator().manual_seed(0), ratio=0.5)
+    assert frozen.tolist() == [True, False, False]                # ... so ClipCov may choose it
+    assert pg[0].item() == pytest.approx(6.0)                     # -3 A: the dual cap ...
+    (g0,) = torch.autograd.grad(pg[0], logits, retain_graph=True)
+    assert torch.count_nonzero(g0) == 0                            # ... whose gradient is none
+    weight = torch.full((3,), 1 / 3)
+
+    def grad(mask):
+        loss = L.ppo_loss(pg, kl, weight, torch.tensor(mask))
+        return torch.autograd.grad(loss, logits, retain_graph=True)[0]
+    none = grad([False, False, False])
+    torch.testing.assert_close(grad([True, False, False]), none, rtol=0, atol=0)  # no change
+    assert not torch.allclose(grad([False, False, True]), none)   # freezing step 2 would change
+
+
+def test_the_ppo_update_steps_along_the_clipped_gradient_of_the_plain_objective(monkeypatch):
+    """ppo_update as it runs, two minibatches in a row, a real SGD step after each: every step
+    is taken along autograd's gradient of Eq. (11) written here per step from the definitions,
+    at the weights of that moment, clipped to norm 1. Per step min(rho A, clip(rho, 1 - 0.2,
+    1 + 0.28) A), for A < 0 at least 3 A (the dual clip), minus 0.001 KL(pi || pi_ref) over the
+    four actions, weighted 1 / (B |tau_i|) within each minibatch of B = 4; ragged trajectories,
+    ratios over [0.1, 10], advantages of both signs (ClipCov off: its own test checks it)."""
+    pol, ref = _walker(6), _walker(7)
+    trajs = L.rollout(pol, [1_000_550 + i for i in range(8)], range(8), 30, L.Config().delta,
+                      rows=8, record=True)
+    assert len({len(t["actions"]) for t in trajs}) >= 3
+    rng = np.random.default_rng(0)
+    for t in trajs:  # pi_old: the recorded policy's log-probs shifted so rho spans [0.1, 10]
+        t["logp"] = t["logp"] - rng.uniform(np.log(0.1), np.log(10), len(t["logp"]))
+    A = [rng.normal(0, 6.0, len(t["actions"])) for t in trajs]  # large: the clipping binds
+    seen = []  # per step: the weights it started from and the gradient it was handed
+
+    class Recording(torch.optim.SGD):
+        def step(self):
+            seen.append(([p.detach().clone() for p in pol.trainable()],
+                         [p.grad.clone() for p in pol.trainable()]))
+            super().step()
+    monkeypatch.setattr(L, "clipcov", lambda terms, gen=None: torch.zeros_like(terms.clipped) > 0)
+    order = np.array([3, 0, 7, 5, 1, 6, 2, 4])
+    L.ppo_update(pol, ref, Recording(pol.trainable(), lr=0.2), trajs, A, order, None)
+    assert len(seen) == 2
+    rho_all, norms = [], []
+    for mb, (weights, got) in zip((order[:4], order[4:]), seen):
+        now = copy.deepcopy(pol)                          # the policy at that moment's weights
+        with torch.no_grad():
+            for p, w in zip(now.trainable(), weights):
+                p.copy_(w)
+        J = 0.0
+        for i in mb:
+            t = trajs[i]
+            logits, is_act, _ = now([t])
+            logp = torch.log_softmax(logits[is_act], -1)
+            with torch.no_grad():
+                logp_ref = torch.log_softmax(ref([t])[0][is_act], -1)
+            a = torch.as_tensor(t["actions"])
+            adv = torch.as_tensor(A[i], dtype=torch.float32)
+            rho = torch.exp(logp.gather(1, a[:, None])[:, 0] - torch.as_tensor(t["logp"]).float())
+            rho_all.append(rho.detach())
+            obj = torch.minimum(rho * adv, torch.clamp(rho, 0.8, 1.28) * adv)
+            obj = torch.where(adv < 0, torch.maximum(obj, 3.0 * adv), obj)
+            kl = (logp.exp() * (logp - logp_ref)).sum(-1)
+            J = J + (obj - 1e-3 * kl).sum() / (len(mb) * len(a))
+        expect = torch.autograd.grad(-J, now.trainable())
+        norm = torch.sqrt(sum((g ** 2).sum() for g in expect))
+        norms.append(norm.item())
+        for g, e in zip(got, expect):                    # clipped: at most norm 1
+            torch.testing.assert_close(g, e * min(1.0, 1.0 / (norm.item() + 1e-6)),
+                                       rtol=1e-4, atol=1e-7)
+    assert min(norms) > 1.2                              # the clipping binds at both steps
+    moved = [(a - b).abs().max() for a, b in zip(seen[0][0], seen[1][0])]
+    assert max(moved) > 1e-2                             # the first step moved the weights
+    rho = torch.cat(rho_all)
+    assert rho.min() < 0.2 and rho.max() > 5 and (rho > 3).any()   # both clips and the dual clip
+
+
+def test_kl_is_the_full_kl_over_the_four_actions():
+    logits, actions, adv, weight = _ppo_inputs(1)
+    ref = torch.log_softmax(torch.randn(64, 4, generator=torch.Generator().manual_seed(5)), -1)
+    p, q = torch.softmax(logits, -1).detach().numpy(), ref.exp().numpy()
+    kl = (p * np.log(p / q)).sum(1)
+    old = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
+    loss, s = _ppo_loss(logits, actions, old, adv, ref, weight, cov_ratio=0)
+    assert s["kl"] == pytest.approx(kl.mean(), rel=1e-5)
+    no_kl, _ = _ppo_loss(
+        logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, cov_ratio=0
+    )
+    assert (loss - no_kl).item() == pytest.approx(L.KL_BETA * (weight.numpy() * kl).sum(), rel=1e-4)
+
+
+def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
+    n = 10_000
+    g = torch.Generator().manual_seed(2)
+    logits = torch.randn(n, 4, generator=g, requires_grad=True)
+    actions = torch.randint(0, 4, (n,), generator=g)
+    logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
+    adv = torch.randn(n, generator=g) * 3
+    # 30 % of steps are clipped
+    old = logp - torch.where(torch.rand(n, generator=g) < 0.3, 0.5, 0.0)
+    weight = torch.full((n,), 1 / n)
+    loss, s = _ppo_loss(
+        logits, actions, old, adv,
+        torch.log_softmax(logits, -1).detach(),
+        weight,
+        torch.Generator().manual_seed(0),
+    )
+    per_step = torch.autograd.grad(loss, logits)[0].abs().sum(1)
+    cov = (adv - adv.mean()) * (logp - logp.mean())
+    ratio = torch.exp(logp - old)
+    clipped = -adv * torch.clamp(ratio, 0.8, 1.28) > -adv * ratio
+    zero = per_step < 1e-7                          # only the KL round-off remains there
+    k = max(1, int(2e-4 * n))
+    assert s["cov_frac"] * n == pytest.approx(k)
+    dead = zero & ~clipped                        # zero gradient but not explained by the PPO clip
+    assert int(dead.sum()) == k
+    assert torch.all((cov[dead] > 1) & (cov[dead] < 5))
+
+
+# ------------------------------------------------------------ the two stages, tiny
+# (the fixtures' run folder is shared: a test that would change what is there copies it first)
+TINY = [
+    "--demos", "6", "--sft-steps", "25", "--batch", "3", "--eval-episodes", "4", "--seed", "3",
+    "--views", "300", "--pretrain-steps", "30", "--device", "cpu", "--ranks", "1",
+]  # on the CPU wherever the suite runs: only the CUDA checks choose CUDA
+
+
+@pytest.fixture(scope="module")
+def sft_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run"))
+    return out, L.main(["--stage", "sft", "--out", out] + TINY)
+
+
+def test_tiny_sft_run_lowers_the_loss_and_writes_a_loadable_checkpoint(sft_run):
+    out, summary = sft_run
+    assert summary["loss_last"] < summary["loss_first"]
+    policy, ck = L.load_checkpoint(os.path.join(out, "sft.pt"), "cpu", "")
+    assert ck["stage"] == "sft" and ck["step"] == 25 and "optimizer" in ck
+    with open(os.path.join(out, "sft.jsonl")) as f:
+        last = json.loads(f.readlines()[-1])
+    assert last == json.loads(json.dumps(summary))
+    for m in (summary["untrained"], summary["trained"]):
+        assert m["episodes"] == 4 and sum(b["episodes"] for b in m["bins"].values()) == 4
+    # demos come from the cache now
+    again = L.main(["--stage", "sft", "--out", out] + TINY)
+    assert {k: v for k, v in again.items() if k != "seconds"} == {
+        k: v for k, v in summary.items() if k != "seconds"
+    }
+
+
+def _copy_caches(src, dst, names=("demos-", "encoder-")):
+    """The run folder's demonstrations and encoder (and whatever else names) into another one."""
+    for f in os.listdir(src):
+        if f.startswith(names):
+            with open(os.path.join(src, f), "rb") as a, open(os.path.join(dst, f), "wb") as b:
+                b.write(a.read())
+
+
+def _sft_record(out):
+    """A run folder's imitation losses and its sft.pt weights."""
+    with open(os.path.join(out, "sft.jsonl")) as f:
+        losses = [r["loss"] for r in map(json.loads, f) if "step" in r]
+    return losses, torch.load(os.path.join(out, "sft.pt"), weights_only=True)["model"]
+
+
+def _assert_same_sft(out, reference):
+    (losses, weights), (ref_losses, ref_weights) = _sft_record(out), _sft_record(reference)
+    np.testing.assert_allclose(losses, ref_losses, rtol=0, atol=1e-5)
+    assert weights.keys() == ref_weights.keys()
+    for k in weights:
+        torch.testing.assert_close(weights[k], ref_weights[k], rtol=0, atol=1e-5)
+
+
+def _encoder_weights(path, prefix="encoder."):
+    state = torch.load(path, weights_only=True)
+    state = state.get("model", state.get("encoder"))
+    return (
+        {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)} if prefix else state
+    )
+
+
+TINY_RL = ["--stage", "rl", "--episodes", "16", "--eval-episodes", "4", "--device", "cpu",
+           "--ranks", "1"]
+
+
+@pytest.fixture(scope="module")
+def rl_run(sft_run):
+    """A tiny RL run from the SFT fixture's sft.pt: its summary, and what each PPO pass was
+    handed as the KL reference with the statistics it returned."""
+    out, _ = sft_run
+    passes = []
+    real = L.ppo_update
+
+    def ppo_update(policy, ref, *args):
+        stats = real(policy, ref, *args)
+        passes.append((ref, stats))
+        return stats
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(L, "RL_STEPS", 40)                      # short rollouts: a quick test
+        patch.setattr(L, "ppo_update", ppo_update)
+        return L.main(TINY_RL + ["--out", out, "--episodes", "32"]), passes
+
+
+def test_tiny_rl_run(sft_run, rl_run, monkeypatch):
+    out, sft = sft_run
+    assert set(sft["encoder_accuracy"]) == {"object", "wall"}
+    assert 0 < sft["pretrain_seconds"] < sft["seconds"]
+    summary, passes = rl_run
+    assert summary["episodes"] == 32 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
+    # every kernel, on the same buffers
+    assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)
+    assert summary["value_error"] == summary["value_error_by_kernel"]["timestep"]
+    assert os.path.exists(os.path.join(out, "rl-timestep-s30.pt"))
+    with open(os.path.join(out, "rl-timestep-s30.jsonl")) as f:
+        lines = [json.loads(x) for x in f]
+    assert lines[0]["update"] == 1 and {
+        "sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200",
+        "ve_by_kernel",
+    } <= set(lines[0])
+    assert lines[-1]["stage"] == "rl"
+    # the run's correlation: the updates' mean
+    ups = [x for x in lines if "update" in x]
+    assert summary["return_correlation"] == pytest.approx(
+        dict(
+            timestep=np.mean([x["corr_t"] for x in ups]),
+            distance=np.mean([x["corr_d"] for x in ups]),
+        )
+    )
+    assert all(-1 <= x["corr_t"] <= 1 and -1 <= x["corr_d"] <= 1 for x in ups)
+    # the vision encoder stays frozen: bit-identical in the pretraining cache, after SFT and RL
+    [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
+    pretrained = _encoder_weights(os.path.join(out, cache), prefix="")
+    for ck in ("sft.pt", "rl-timestep-s30.pt"):
+        after = _encoder_weights(os.path.join(out, ck))
+        assert after.keys() == pretrained.keys() and all(
+            torch.equal(after[k], pretrained[k]) for k in after
+        )
+    ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
+    policy = L.Policy()
+    policy.load_state_dict(ck["model"])
+    # the untrained policy, seeded as stage_sft seeds it, is the one imitation began from ...
+    start = L.fresh_policy(L.parse_args(TINY), torch.device("cpu"), policy.encoder)
+    assert L.digest(start.state_dict()) == ck["start"]
+    for name, w in start.state_dict().items():  # ... and all but the frozen encoder learned
+        assert torch.equal(w, ck["model"][name]) == name.startswith("encoder."), name
+    monkeypatch.setattr(L, "RL_STEPS", 40)
+    d = L.main(
+        [
+            "--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "1", "--kernel",
+            "distance", "--device", "cpu", "--ranks", "1",
+        ]
+    )
+    assert (
+        d["row"] == "HAPO (distance, 30)"
+        and d["sigma"] == 30
+        and os.path.exists(os.path.join(out, "rl-distance-s30.pt"))
+    )
+    assert d["value_error"] == d["value_error_by_kernel"]["distance"]
+
+
+def test_rl_keeps_the_sft_policy_as_its_kl_reference(sft_run, rl_run):
+    """Eq. (11)'s pi_ref is the SFT policy, fixed: over a tiny run of two updates the trained
+    weights move, the KL to the reference is 0 at the first minibatch (the two are still one
+    policy) and positive at every later one, the second update's first included (a reference
+    copied anew each update would be 0 there), and both updates are handed the one reference,
+    which holds sft.pt's weights at the end."""
+    out, _ = sft_run
+    _, passes = rl_run
+    sft = torch.load(os.path.join(out, "sft.pt"), weights_only=True)["model"]
+    rl = torch.load(os.path.join(out, "rl-timestep-s30.pt"), weights_only=True)["model"]
+    assert any(not torch.equal(sft[k], rl[k]) for k in sft if not k.startswith("encoder."))
+    kl = [s["kl"] for _, stats in passes for s in stats]
+    assert len(kl) == 8 and kl[0] == pytest.approx(0, abs=1e-9) and min(kl[1:]) > 1e-7
+    ref = passes[0][0]
+    assert all(r is ref for r, _ in passes)
+    assert ref.state_dict().keys() == sft.keys()
+    assert all(torch.equal(v, sft[k]) for k, v in ref.state_dict().items())
+
+
+def test_outcome_rewards_are_one_at_the_end_of_a_success():
+    for success, last in ((True, 1.0), (False, 0.0)):
+        r = L.outcome_rewards(dict(actions=np.ones(7, int), success=success))
+        assert r.tolist() == [0.0] * 6 + [last]
+    assert L.outcome_rewards(dict(actions=np.ones(1, int), success=True)).tolist() == [1.0]
+
+
+def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path, monkeypatch, capsys):
+    """--reward sparse (the REINFORCE++ row): each rollout's return is its success, 1 or 0. (Begun
+    from an sft.pt an interrupted run left, which the stage says.)"""
+    out, _ = sft_run
+    ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
+    torch.save(dict(ck, interrupted=True), tmp_path / "sft.pt")
+    monkeypatch.setattr(L, "RL_STEPS", 40)
+    monkeypatch.setattr(L, "EVAL_STEPS", 40)
+    s = L.main(TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1", "--kernel", "constant",
+                          "--reward", "sparse"])
+    assert f"note: {tmp_path / 'sft.pt'} is from an interrupted run" in capsys.readouterr().out
+    assert s["row"] == "REINFORCE++ (sparse)" and s["reward"] == "sparse"
+    with open(tmp_path / "rl-constant-sparse.jsonl") as f:
+        [update] = [r for r in map(json.loads, f) if "update" in r]
+    assert update["ret"] == pytest.approx(update["sr"] / 100)  # the mean return is the SR
+
+
+def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypatch):
+    """--eval-every 1 over two updates: the held-out table after update 1 is the final table of a
+    run of one update (the first update is the same in both)."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("sft.pt",))
+    monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts and
+    monkeypatch.setattr(L, "EVAL_STEPS", 40)                 # evaluations: a quick test
+    rl = TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1"]
+    def first_update():
+        with open(tmp_path / "rl-timestep-s30.jsonl") as f:
+            recs = [json.loads(x) for x in f]
+        return recs, {k: v for k, v in recs[0].items() if k not in ("seconds", "rollout_share")}
+    scored = {}                                              # label: the weights it scored
+    real = L.evaluate
+    def evaluate(policy, cfg, label):
+        scored[label] = L.digest(policy.state_dict())
+        return real(policy, cfg, label)
+    monkeypatch.setattr(L, "evaluate", evaluate)
+    two = L.main(rl + ["--episodes", "32", "--eval-every", "1"])
+    recs, update = first_update()
+    assert [r["eval"] for r in recs if "eval" in r] == two["evals"]
+    one = L.main(rl)
+    assert first_update()[1] == update                       # the same first update ...
+    assert [e["update"] for e in two["evals"]] == [1] and list(scored) == ["update 1"]
+    weights = torch.load(tmp_path / "rl-timestep-s30.pt", weights_only=True)["model"]
+    assert scored["update 1"] == L.digest(weights)           # ... so the same weights were scored
+    assert {k: v for k, v in two["evals"][0].items() if k != "update"} == one["after"]
+
+
+# ============================================================ appendix A: the world
+# The house's physics against pymunk and hand-built layouts, the geodesic fields, the camera
+# against pymunk's segment queries, the demonstrator and the oracle horizon.
 
 # ------------------------------------------------------------ hand-built houses
 def box_walls(x0, y0, x1, y1, room, doors=()):
@@ -75,7 +1199,7 @@ def body_in(house, x, y, heading=0):
     return b
 
 
-# ------------------------------------------------------------ world: physics
+# ------------------------------------------------------------ physics
 def test_same_seed_same_house_frames_rewards_and_demo():
     runs = []
     for _ in range(2):
@@ -111,17 +1235,6 @@ def test_agent_never_inside_a_wall_or_object():
         n += len(walked)
     assert n == 3600
     assert worst >= L.AGENT_R - 2e-3, f"agent {L.AGENT_R - worst:.4f} m inside a solid"
-
-
-def test_reward_stays_finite_where_the_grid_sees_no_free_cell():
-    env = L.NavEnv()
-    env.reset(1_000_917)
-    # a 0.45 m gap between furniture, found by a random walk
-    x, y = 15.592506350946113, 6.989926641600181
-    assert np.isinf(env.grid.lookup(env.goal, [(x, y)])[0])
-    env.body.place(x, y, 0)
-    _, r, *_ = env.step(L.LEFT)
-    assert r == pytest.approx(-0.01) and np.isfinite(env.d)
 
 
 def test_forward_moves_a_quarter_metre_in_free_space():
@@ -193,7 +1306,7 @@ def test_occupancy_grid_matches_pymunk():
     assert np.array_equal(free, clearance(house, pts) >= L.AGENT_R)       # the geometry written out
 
 
-# ------------------------------------------------------------ world: geodesics, reward, SPL
+# ------------------------------------------------------------ geodesics
 def test_geodesic_field_on_a_hand_built_layout():
     grid = L.Grid(two_rooms())
     # cell centres sit at odd multiples of it
@@ -237,64 +1350,6 @@ def test_goal_distance_is_to_the_object_surface():
     c = L.CELL / 2
     assert grid.lookup(goal, [(5 + c, 2 + c)])[0] == pytest.approx(7.0 - 0.3 - (5 + c), abs=1e-9)
     assert grid.lookup(goal, [(1 + c, 2 + c)])[0] == pytest.approx(7.0 - 0.3 - (1 + c), abs=1e-9)
-
-
-def _walk_to_goal(seed):
-    env = L.NavEnv()
-    env.reset(seed)
-    d, pos, rewards, done = [env.d], [env.body.pos], [], False
-    while not done:
-        a = L.greedy_action(env.body, env.grid, env.goal, 0.5)
-        _, r, te, tr, info = env.step(a)
-        d.append(float(env.grid.lookup(env.goal, [env.body.pos])[0]))
-        pos.append(env.body.pos)
-        rewards.append(r)
-        done = te or tr
-    return env, np.array(d), np.array(pos), np.array(rewards), info
-
-
-def test_reward_and_spl_match_the_formulas():
-    env, d, pos, rewards, info = _walk_to_goal(1_000_031)
-    assert info["success"] and d[-1] <= L.SUCCESS_M
-    p = np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()          # path actually walked
-    l = d[0] - L.SUCCESS_M                                           # shortest path into the region
-    spl = l / max(p, l)
-    assert info["spl"] == pytest.approx(spl, rel=1e-9) and 0 < spl <= 1
-    expect = -(d[1:] - d[:-1]) - 0.01
-    expect[-1] += 2.5 * spl
-    np.testing.assert_allclose(rewards, expect, atol=1e-9)
-    # telescoping: the return is the progress made, minus the slack, plus the bonus
-    assert rewards.sum() == pytest.approx(d[0] - d[-1] - 0.01 * len(rewards) + 2.5 * spl)
-
-
-def test_stop_outside_the_success_region_fails():
-    env = L.NavEnv()
-    obs, info = env.reset(1_000_032)
-    assert info["distance"] > L.SUCCESS_M
-    _, r, te, tr, info = env.step(L.STOP)
-    assert te and not tr and not info["success"] and info["spl"] == 0
-    assert r == pytest.approx(-0.01)
-
-
-def test_truncation_at_the_step_budget():
-    env = L.NavEnv(max_steps=5)
-    env.reset(1_000_033)
-    for k in range(5):
-        _, r, te, tr, info = env.step(L.LEFT)
-    assert tr and not te and not info["success"] and r == pytest.approx(-0.01)
-
-
-def test_bad_actions_and_steps_after_the_end_raise_clear_errors():
-    env = L.NavEnv()
-    env.reset(1_000_034)
-    for bad in (4, -1, "MOVE_FORWARD", 1.0, None):
-        with pytest.raises(ValueError, match="action must be"):
-            env.step(bad)
-    env.step(L.STOP)
-    with pytest.raises(RuntimeError, match="after the episode ended"):
-        env.step(L.FORWARD)
-    with pytest.raises(RuntimeError, match="after the episode ended"):
-        L.NavEnv().step(L.FORWARD)
 
 
 # ------------------------------------------------------------ camera
@@ -432,12 +1487,6 @@ def test_camera_wall_colour_and_slice_height_shrink_with_distance():
 
 
 # ------------------------------------------------------------ demonstrator, horizons
-@pytest.fixture(scope="module")
-def demos():
-    """40 demonstrations in training houses, for the tests that only read them."""
-    return [L.demonstrate(s) for s in range(1_000_300, 1_000_340)]
-
-
 def test_demonstrator_succeeds_within_the_budget(demos):
     assert np.mean([d["success"] for d in demos]) >= 0.95
     assert all(len(d["frames"]) == len(d["actions"]) <= L.EVAL_STEPS for d in demos)
@@ -518,17 +1567,6 @@ def test_grounding_label_is_the_target_colour_in_the_frame(demos):
     assert n > 1000 and agree / n >= 0.995, agree / n
 
 
-def test_default_evaluation_set_covers_the_three_horizon_bins():
-    bins = [L.horizon_bin(L.episode(s)[5]) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 200)]
-    share = {b: bins.count(b) / len(bins) for b in ("<50", "50-200", ">200")}
-    assert share[">200"] >= 0.15 and share["<50"] >= 0.1 and share["50-200"] >= 0.3, share
-    def house(seed):  # an episode's house is the first draw of its seed's generator
-        return L.make_house(np.random.default_rng(seed))
-    assert house(L.EVAL_SEEDS + 7) == L.episode(L.EVAL_SEEDS + 7)[0]
-    train = {house(s) for s in range(L.TRAIN_SEEDS, L.TRAIN_SEEDS + 20)}
-    assert not train & {house(s) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 20)}
-
-
 def test_oracle_horizon_is_twice_a_shortest_path_follower():
     house, grid, cat, goal, start, oracle = L.episode(1_000_035)
     b = body_in(house, *start)
@@ -543,876 +1581,12 @@ def test_oracle_horizon_is_twice_a_shortest_path_follower():
     assert grid.lookup(goal, [b.pos])[0] <= L.SUCCESS_M
 
 
-# ------------------------------------------------------------ model: cache, pruning
-def _walker(seed=0, stop=-3.0):
-    """An untrained policy that seldom stops, so rollouts are long and ragged."""
-    torch.manual_seed(seed)
-    pol = L.Policy()
-    with torch.no_grad():
-        pol.head.bias[L.STOP] = stop
-    return pol
-
-
-def _onepass_logp(pol, eps):
-    with torch.no_grad():
-        logits, is_act, _ = pol(eps)
-    logits, is_act = logits.cpu(), is_act.cpu()
-    acts = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
-    return torch.log_softmax(logits[is_act], -1).gather(1, acts[:, None])[:, 0]
-
-
-@pytest.mark.parametrize("delta", [0.995, 1.0])
-def test_cached_rollout_logprobs_equal_the_one_pass_forward(delta):
-    pol = _walker()
-    eps = [L.rollout(pol, [1_000_500 + i], [i], n, delta, record=True)[0]
-           for i, n in enumerate([9, 31, 40])]
-    batch = L.rollout(
-        pol, [1_000_500 + i for i in range(6)], range(6), 40, delta, rows=3, record=True
-    )
-    for group in (eps, batch):
-        assert len({len(e["actions"]) for e in group}) >= 2                   # ragged
-        rec = torch.as_tensor(np.concatenate([e["logp"] for e in group])).float()
-        assert (_onepass_logp(pol, group) - rec).abs().max() < 1e-5
-    kept = np.concatenate([e["keep"][1:].ravel() for e in eps])
-    assert (kept.all() if delta == 1.0 else kept.mean() < 0.9)
-
-
-def test_the_padded_pass_for_gpus_gives_the_per_episode_logits():
-    """On CUDA a minibatch is one padded, masked pass; on a CPU one causal pass per episode. Both
-    must read the same logits at every action token of a ragged batch."""
-    pol = _walker(4)
-    eps = L.rollout(
-        pol, [1_000_520 + i for i in range(5)], range(5), 35, L.Config().delta, rows=5, record=True
-    )
-    assert len({len(e["actions"]) for e in eps}) >= 3
-    with torch.no_grad():
-        (a, ia, sa), (b, ib, sb) = pol(eps, padded=False), pol(eps, padded=True)
-    assert torch.equal(ia, ib)
-    assert (a[ia] - b[ib]).abs().max() < 1e-5 and (sa[ia] - sb[ib]).abs().max() < 1e-5
-
-
-needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-
-
-@needs_cuda
-def test_on_cuda_the_default_padded_pass_gives_the_cpu_per_episode_logits():
-    """What a GPU run trains on: the default forward on CUDA (one padded pass) reads the logits the
-    CPU's per-episode passes read, on a ragged batch of recorded episodes at the default delta."""
-    pol = _walker(4)
-    eps = L.rollout(pol, [1_000_520 + i for i in range(5)], range(5), 35, 0.995, rows=5,
-                    record=True)
-    assert len({len(e["actions"]) for e in eps}) >= 3
-    with torch.no_grad():
-        a, ia, sa = pol(eps, padded=False)
-        b, ib, sb = copy.deepcopy(pol).cuda()(eps)
-    ib = ib.cpu()
-    assert torch.equal(ia, ib)
-    assert (a[ia] - b.cpu()[ib]).abs().max() < 1e-4
-    assert (sa[ia] - sb.cpu()[ib]).abs().max() < 1e-4
-
-
-@needs_cuda
-def test_a_cuda_rollout_records_the_log_probs_of_its_own_forward_pass():
-    pol = _walker().cuda()
-    eps = L.rollout(pol, [1_000_500 + i for i in range(6)], range(6), 40, 0.995, rows=3,
-                    record=True)
-    assert len({len(e["actions"]) for e in eps}) >= 2
-    rec = torch.as_tensor(np.concatenate([e["logp"] for e in eps])).float()
-    assert (_onepass_logp(pol, eps) - rec).abs().max() < 1e-4
-
-
-def test_recorded_features_are_the_encoders_features_of_the_replayed_frames():
-    """PPO reuses what the rollout computed: replaying the recorded actions in a fresh environment
-    renders the same frames, and the frozen encoder gives them the recorded features (to float
-    rounding: the rollout encodes a batch of its rows, here all frames at once)."""
-    pol = _walker(3)
-    eps = L.rollout(
-        pol, [1_000_510, 1_000_511, 1_000_512], [1, 2, 3], 30, L.Config().delta, rows=2, record=True
-    )
-    for ep in eps:
-        env = L.NavEnv(30)
-        frames = [env.reset(ep["seed"])[0]["rgb"]]
-        for a in ep["actions"][:-1]:
-            frames.append(env.step(int(a))[0]["rgb"])
-        np.testing.assert_allclose(
-            ep["feats"], pol.encode(np.stack(frames)).numpy(), rtol=0, atol=1e-5
-        )
-
-
-def _features(frames, seed=0):
-    torch.manual_seed(seed)
-    return L.Policy().encode(frames).numpy()
-
-
-def _reference_masks(feats, delta):
-    """Eq. (6) written out: keep a token iff its max cosine to the kept tokens before is < delta."""
-    feats = feats / np.linalg.norm(feats, axis=-1, keepdims=True)
-    hist, masks = np.zeros((0, feats.shape[-1])), []
-    for t, f in enumerate(feats):
-        keep = np.ones(len(f), bool) if (t == 0 or delta >= 1) else (f @ hist.T).max(1) < delta
-        hist = np.concatenate([hist, f[keep]])
-        masks.append(keep)
-    return np.array(masks)
-
-
-def test_pruning_rule_first_frame_and_delta_one():
-    frames = _features(L.demonstrate(1_000_600)["frames"])
-    # batched together
-    ragged = [
-        frames,
-        _features(L.demonstrate(1_000_603)["frames"]),
-        frames[:7],
-        frames[::-1][:30].copy(),
-    ]
-    for delta in (0.9, L.Config().delta):
-        masks = L.prune_masks(ragged, delta, rows=3)
-        assert masks[0][0].all() and not masks[0].all()
-        for f, m in zip(ragged, masks):
-            assert np.array_equal(m, _reference_masks(f, delta))
-    assert all(m.all() for m in L.prune_masks(ragged, 1.0))
-    assert L.prune_masks([np.repeat(frames[:1], 5, 0)], 1.0)[0].all()      # even identical frames
-
-
-def test_a_future_frame_never_changes_an_earlier_mask(demos):
-    frames = max((d["frames"] for d in demos), key=len)
-    delta, k = L.Config().delta, len(frames) // 2
-    full = L.prune_masks([_features(frames)], delta)[0]
-    assert not full.all()
-    assert np.array_equal(L.prune_masks([_features(frames[:k])], delta)[0], full[:k])
-    changed = frames.copy()
-    changed[k:] = 255 - changed[k:]
-    assert np.array_equal(L.prune_masks([_features(changed)], delta)[0][:k], full[:k])
-
-
-def test_pruned_tokens_have_no_influence_on_any_output():
-    pol = _walker(1, stop=-8.0)
-    ep = L.rollout(pol, [1_000_602], [0], 40, L.Config().delta, record=True)[0]
-    assert not ep["keep"].all()
-    scribbled = dict(ep, feats=ep["feats"].copy())
-    rng = np.random.default_rng(0)
-    for t, p in zip(*np.nonzero(~ep["keep"])):
-        scribbled["feats"][t, p] = rng.normal(0, 3, L.FEAT)
-    np.testing.assert_allclose(_onepass_logp(pol, [scribbled]), _onepass_logp(pol, [ep]), atol=1e-6)
-    t, p = map(int, np.argwhere(ep["keep"][1:])[0])
-    # a kept token does count
-    scribbled["feats"][t + 1, p] *= -1
-    assert (_onepass_logp(pol, [scribbled]) - _onepass_logp(pol, [ep])).abs().max() > 1e-4
-
-
-def test_a_rollouts_recorded_masks_are_eq_6_with_rows_reused():
-    """Seven episodes on two rows, each house rolled out again and again (as RL's groups are): a
-    row's next episode starts from no pruning history, though it sees the same first frame."""
-    eps = L.rollout(_walker(5), [1_000_530] * 4 + [1_000_531] * 3, range(7), 45,
-                    L.Config().delta, rows=2, record=True)
-    assert len({len(e["actions"]) for e in eps}) >= 3
-    for ep in eps:
-        assert np.array_equal(ep["keep"], _reference_masks(ep["feats"], L.Config().delta))
-    assert not all(ep["keep"].all() for ep in eps)
-
-
-def _fixed_policy(logits):
-    """A policy whose pi(. | s_t) is softmax(logits) at every step: a zero head with that bias."""
-    pol = L.Policy()
-    with torch.no_grad():
-        pol.head.weight.zero_()
-        pol.head.bias[:4] = torch.tensor(logits)
-    return pol
-
-
-def test_the_rollout_samples_from_pi():
-    """Eq. (8): pooled over every step of many episodes, the drawn actions follow softmax(logits)
-    (chi-square, 3 degrees of freedom); each draw is the inverse CDF at the next uniform of the
-    episode's own generator, seeded by its key."""
-    logits = [-2.5, 0.8, 0.1, -0.4]
-    seeds = [L.EVAL_SEEDS + i for i in range(40)]  # built (cached) by the evaluation set's check
-    eps = L.rollout(_fixed_policy(logits), seeds, range(40), 40, L.Config().delta, rows=8)
-    drawn = np.concatenate([e["actions"] for e in eps])
-    assert len(drawn) > 500
-    pi = np.exp(logits) / np.exp(logits).sum()
-    expected = len(drawn) * pi
-    chi2 = (((np.bincount(drawn, minlength=4) - expected) ** 2) / expected).sum()
-    assert chi2 < 16.27                                       # p = 0.001 at 3 degrees of freedom
-    p = torch.log_softmax(torch.tensor(logits), -1).exp().numpy()   # as the rollout holds pi
-    for key, e in enumerate(eps):
-        rng = np.random.default_rng(key)
-        rebuilt = []
-        for _ in e["actions"]:
-            u, total, a = rng.random() * p.sum(), 0.0, 0
-            while a < 3 and total + p[a] < u:                 # the first action reaching u
-                total += p[a]
-                a += 1
-            rebuilt.append(a)
-        assert rebuilt == list(e["actions"])
-
-
-def test_rope_scores_depend_only_on_how_many_steps_apart():
-    torch.manual_seed(0)
-    # (B, S, heads, head_dim)
-    q, k = torch.randn(2, 1, 5, 2, 16).unbind(0)
-    pos_q, pos_k = torch.tensor([[0, 3, 3, 7, 40]]), torch.tensor([[1, 1, 9, 2, 300]])
-
-    def scores(pq, pk):
-        return torch.einsum("bshd,bshd->bsh", L.rope(q, pq), L.rope(k, pk))
-    plain = torch.einsum("bshd,bshd->bsh", q, k)
-    # t = 0: no rotation
-    assert torch.allclose(L.rope(q, torch.zeros_like(pos_q)), q)
-    # same step: as without
-    assert torch.allclose(scores(pos_q, pos_q), plain, atol=1e-5)
-    assert torch.allclose(scores(pos_q + 57, pos_k + 57), scores(pos_q, pos_k), atol=1e-4)
-    assert not torch.allclose(scores(pos_q, pos_k), scores(pos_q, pos_k + 1), atol=1e-2)
-
-
-# ------------------------------------------------------------ imitation
-def test_il_loss_counts_only_action_positions():
-    pol = _walker(2)
-    eps = L.rollout(pol, [1_000_700, 1_000_701], [0, 1], 20, L.Config().delta, record=True)
-    logits, is_act, _ = pol(eps)
-    targets = torch.zeros(is_act.shape, dtype=torch.long)
-    targets[is_act] = torch.as_tensor(np.concatenate([e["actions"] for e in eps]))
-    base = L.il_loss(logits, targets, is_act)
-    other = targets.clone()
-    other[~is_act] = torch.randint(0, 4, (int((~is_act).sum()),))
-    assert L.il_loss(logits, other, is_act).item() == base.item()
-    other[is_act] = (other[is_act] + 1) % 4
-    assert L.il_loss(logits, other, is_act).item() != pytest.approx(base.item())
-    ref = -torch.log_softmax(logits[is_act], -1).gather(1, targets[is_act][:, None]).mean()
-    assert base.item() == pytest.approx(ref.item(), rel=1e-6)
-
-
-def test_instruction_check_measures_p_stop_under_right_and_wrong_goals():
-    """With the blocks silenced (zero output projections), the action token's logits are
-    head(LN(D(a_{t-1}) + goal + slot)) by hand: a goal-dependent STOP bias is what the check reads.
-    """
-    torch.manual_seed(0)
-    pol = L.Policy()
-    with torch.no_grad():
-        for blk in pol.blocks:
-            for lin in (blk.proj, blk.mlp[2]):
-                lin.weight.zero_(), lin.bias.zero_()
-        pol.instr.weight.copy_(torch.randn(len(L.CATEGORIES), 64) * 3)
-    cfg = L.Config(delta=1.0)
-    got = L.instruction_check(pol, cfg, n=4)
-    demos = [L.demonstrate(L.CHECK_SEEDS + i) for i in range(4)]
-    p = []
-    with torch.no_grad():
-        for shift in range(6):
-            ps = []
-            for d in demos:
-                t = np.flatnonzero(d["actions"] == L.STOP)
-                prev = np.where(t > 0, d["actions"][t - 1], L.START)
-                x = (
-                    pol.act.weight[prev]
-                    + pol.instr.weight[(d["cat"] + shift) % 6]
-                    + pol.slot.weight[pol.slot_act]
-                )
-                ps += torch.softmax(pol.head(pol.ln(x))[:, :4], -1)[:, L.STOP].tolist()
-            p.append(np.mean(ps))
-    assert got["right"] == pytest.approx(p[0], rel=1e-4) and got["wrong"] == pytest.approx(
-        np.mean(p[1:]), rel=1e-4
-    )
-    assert abs(got["right"] - got["wrong"]) > 1e-3  # the goal does change it here
-
-
-def test_length_balanced_sampler_flattens_the_length_histogram():
-    """The appendix's uniform sampling over lengths 0-400: every 50-step bin below 400 as often,
-    a longer demonstration never; random sampling follows the data."""
-    rng = np.random.default_rng(0)
-    lengths = np.r_[
-        rng.integers(1, 50, 800), rng.integers(50, 150, 150), rng.integers(150, 400, 50),
-        rng.integers(400, 501, 30),
-    ]
-    bins = lengths // 50
-    share = lambda idx: np.bincount(bins[idx], minlength=bins.max() + 1) / len(idx)
-    uniform = share(L.LengthSampler(lengths, "uniform", np.random.default_rng(1))(20_000))
-    raw = share(L.LengthSampler(lengths, "random", np.random.default_rng(1))(20_000))
-    assert np.all(uniform[8:] == 0)                                  # 400 steps or more: never
-    target = 1 / 8
-    assert np.abs(uniform[:8] - target).max() < 0.2 * target
-    assert raw[0] > 0.7 and raw[8:].sum() > 0.02 and np.abs(raw - target).max() > 3 * target
-
-
-def test_uniform_sampling_with_no_short_demonstration_is_one_clear_line():
-    with pytest.raises(SystemExit, match="no demonstration is shorter than 400 steps"):
-        L.LengthSampler([450, 500], "uniform", np.random.default_rng(0))
-    assert len(L.LengthSampler([450, 500], "random", np.random.default_rng(0))(3)) == 3
-
-
-# ------------------------------------------------------------ HAPO
-def ragged(rng, n, lo=1, hi=40, outcome=False):
-    lens = rng.integers(lo, hi, n)
-    if outcome:
-        return [np.r_[np.zeros(k - 1), rng.normal()] for k in lens]
-    return [rng.normal(size=k) for k in lens]
-
-
-def returns(r, gamma):
-    return np.array([sum(gamma ** (k - t) * r[k] for k in range(t, len(r))) for t in range(len(r))])
-
-
-def whiten(xs, unbiased=True):
-    """REINFORCE++ (verl): whiten over every step of the batch, var (N-1), eps 1e-8."""
-    flat = np.concatenate(xs)
-    var = flat.var(ddof=1 if unbiased else 0)
-    return [(x - flat.mean()) / np.sqrt(var + 1e-8) for x in xs]
-
-
-def test_discounted_returns():
-    r = np.array([1.0, -2.0, 0.5, 3.0])
-    np.testing.assert_allclose(L.discounted_returns(r, 0.9), returns(r, 0.9))
-
-
-@pytest.mark.parametrize("n_new", [12, 5])
-def test_constant_kernel_with_batch_whitening_is_reinforce_plus_plus(n_new):
-    rng = np.random.default_rng(n_new)
-    R = ragged(rng, 12)
-    A, G, V = L.hapo_advantages(R, list(range(12)), n_new, "constant", gamma=0.95, loo=False)
-    ref = whiten([returns(r, 0.95) for r in R[-n_new:]])
-    for a, b in zip(A, ref):
-        np.testing.assert_allclose(a, b, atol=1e-10)
-    # outcome rewards, outcome features, leave-one-out: the LOO baseline is affine in the score
-    R = ragged(rng, 12, outcome=True)
-    G = [returns(r, 1.0) for r in R]
-    A = whiten([g - v for g, v in zip(G[-n_new:], outcome_baseline(R, "constant", n_new, True))])
-    for a, b in zip(A, whiten(G[-n_new:])):
-        np.testing.assert_allclose(a, b, atol=1e-10)
-
-
-def test_leave_one_out_with_dense_rewards_is_not_reinforce_plus_plus():
-    rng = np.random.default_rng(3)
-    R = ragged(rng, 10)
-    A, _, _ = L.hapo_advantages(R, list(range(10)), 10, "constant", gamma=0.95, loo=True)
-    ref = whiten([returns(r, 0.95) for r in R])
-    assert max(np.abs(a - b).max() for a, b in zip(A, ref)) > 1e-3
-
-
-def test_the_reinforce_plus_plus_row_runs_reinforce_plus_plus(monkeypatch):
-    """--kernel constant --reward sparse trains on REINFORCE++'s advantages exactly (whitened
-    returns, no leave-one-out), from the second update on too, when the buffer holds more than the
-    new trajectories; HAPO's constant-kernel row (leave-one-out, dense) does not."""
-    rng = np.random.default_rng(0)
-
-    def rollout(policy, seeds, keys, *args, **kwargs):  # random trajectories, no simulator
-        lens = rng.integers(5, 30, len(seeds))
-        return [dict(seed=s, actions=np.ones(n, int), rewards=rng.normal(size=n),
-                     success=bool(rng.random() < 0.5), dist=rng.uniform(0, 9, n + 1))
-                for s, n in zip(seeds, lens)]
-    seen = {}
-
-    def ppo_update(policy, ref, opt, trajs, A, order, gen):
-        seen.update(trajs=trajs, A=A)
-        return []
-    monkeypatch.setattr(L, "rollout", rollout)
-    monkeypatch.setattr(L, "ppo_update", ppo_update)
-    for reward, exact in (("sparse", True), ("dense", False)):
-        cfg = L.parse_args(["--kernel", "constant", "--reward", reward, "--ranks", "1"])
-        buffer = deque(maxlen=L.BUFFER)
-        for u in (1, 2):
-            L.rl_update(None, None, None, cfg, buffer, u, np.random.default_rng(u), None)
-            assert len(buffer) == u * L.ROLLOUT_BATCH
-            ref = whiten([returns(t["rewards"], cfg.gamma) for t in seen["trajs"]])
-            gap = max(np.abs(a - b).max() for a, b in zip(seen["A"], ref))
-            assert gap < 1e-10 if exact else gap > 1e-3
-
-
-def grpo(scores, groups):
-    """verl compute_grpo_outcome_advantage: (s - mean_g) / (std_g + 1e-6), unbiased std; a group of
-    one has mean 0 and std 1."""
-    out = np.zeros(len(scores))
-    for g in set(groups):
-        idx = [i for i, x in enumerate(groups) if x == g]
-        s = np.array([scores[i] for i in idx])
-        mean, std = (0.0, 1.0) if len(s) == 1 else (s.mean(), s.std(ddof=1))
-        out[idx] = (s - mean) / (std + 1e-6)
-    return out
-
-
-def outcome_baseline(R, kernel, n_new, loo, groups=None):
-    """longnav's baseline with one regression sample per trajectory, its return G_0 (gamma 1)."""
-    feat, K = L.kernel_features(kernel, None, [len(r) for r in R], groups)
-    return L.baseline([returns(r, 1.0) for r in R], feat, K, n_new, loo=loo, outcome=True)
-
-
-def test_trajectory_kernel_outcome_no_loo_group_norm_is_grpo():
-    rng = np.random.default_rng(4)
-    groups = [0, 0, 0, 0, 1, 1, 1, 2, 3, 3]
-    R = ragged(rng, len(groups), outcome=True)
-    R[5] = R[4] * 1.0                                # ties are fine
-    V = outcome_baseline(R, "trajectory", len(R), False, groups)
-    A = L.group_standardise([returns(r, 1.0) - v for r, v in zip(R, V)], groups)
-    ref = grpo([r.sum() for r in R], groups)
-    for a, b, r, g in zip(A, ref, R, groups):
-        # documented difference: 0, not verl's raw score
-        lone = groups.count(g) == 1
-        np.testing.assert_allclose(a, np.full(len(r), 0.0 if lone else b), atol=1e-9)
-    same = [np.r_[np.zeros(3), 2.0] for _ in range(3)]  # all-equal group: zero advantage
-    V = outcome_baseline(same, "trajectory", 3, False, [7, 7, 7])
-    A = L.group_standardise([returns(r, 1.0) - v for r, v in zip(same, V)], [7, 7, 7])
-    assert all(np.all(a == 0) for a in A)
-
-
-def test_trajectory_kernel_outcome_loo_no_norm_is_rloo():
-    rng = np.random.default_rng(5)
-    groups = [0, 0, 0, 1, 1, 2]
-    R = ragged(rng, len(groups), outcome=True)
-    s = np.array([r.sum() for r in R])
-    V = outcome_baseline(R, "trajectory", len(R), True, groups)
-    A = [returns(r, 1.0) - v for r, v in zip(R, V)]
-    for i, a in enumerate(A):
-        others = [s[j] for j in range(len(s)) if groups[j] == groups[i] and j != i]
-        # a group of one passes through (verl)
-        expect = s[i] - np.mean(others) if others else s[i]
-        np.testing.assert_allclose(a, expect, atol=1e-10)
-        if others:
-            n = len(others) + 1
-            assert expect == pytest.approx(
-                n
-                / (n - 1)
-                * (s[i] - s[[j for j in range(len(s)) if groups[j] == groups[i]]].mean())
-            )
-
-
-def naive_baseline(R, gamma, sigma, feature=lambda i, t: t):
-    """Eq. (4) with a Gaussian kernel over a step's feature (default: its time step), as a plain
-    loop over (i, t, j, t')."""
-    G = [returns(r, gamma) for r in R]
-    V = []
-    for i, gi in enumerate(G):
-        v = []
-        for t in range(len(gi)):
-            num = den = 0.0
-            for j, gj in enumerate(G):
-                if j == i:
-                    continue
-                for tp in range(len(gj)):
-                    k = math.exp(-(feature(i, t) - feature(j, tp)) ** 2 / (2 * sigma ** 2))
-                    num, den = num + k * gj[tp], den + k
-            v.append(num / den)
-        V.append(np.array(v))
-    return G, V
-
-
-def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
-    rng = np.random.default_rng(6)
-    R = ragged(rng, 7, hi=25)
-    G_ref, V_ref = naive_baseline(R, 0.9, 4.0)
-    A, G, V = L.hapo_advantages(R, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9, loo=True)
-    A_ref = whiten([gr - vr for gr, vr in zip(G_ref, V_ref)])
-    for a, g, v, gr, vr, ar in zip(A, G, V, G_ref, V_ref, A_ref):
-        np.testing.assert_allclose(v, vr, atol=1e-10)
-        np.testing.assert_allclose(g, gr, atol=1e-10)
-        np.testing.assert_allclose(a, ar, atol=1e-10)
-    R2 = [r.copy() for r in R]
-    R2[3] = R2[3] * 10 + 5                           # trajectory 3's own returns change ...
-    _, _, V2 = L.hapo_advantages(R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9)
-    np.testing.assert_allclose(V2[3], V[3], atol=1e-10)    # ... its baseline does not
-    assert np.abs(V2[0] - V[0]).max() > 1e-6               # the others' do
-
-
-def test_a_step_far_from_every_other_sample_keeps_its_kernel_regression():
-    """One 350-step rollout among short ones (sigma = 30): its late steps' baselines are tiny
-    weighted sums, still Eq. (4), not 0; leaving itself out loses no precision there."""
-    rng = np.random.default_rng(8)
-    R = ragged(rng, 5, lo=20, hi=40) + [rng.normal(size=350)]
-    G_ref, V_ref = naive_baseline(R, 0.95, 30.0)
-    _, _, V = L.hapo_advantages(R, list(range(6)), 1, "timestep", sigma=30.0)
-    np.testing.assert_allclose(V[0], V_ref[-1], rtol=1e-9, atol=1e-12)
-    assert np.all(V[0][300:] != 0)
-
-
-def test_distance_kernel_regresses_on_the_steps_still_to_walk():
-    rng = np.random.default_rng(16)
-    R = ragged(rng, 6, hi=20)
-    # geodesic distance before each step, and at the end
-    D = [rng.uniform(0, 12, len(r) + 1) for r in R]
-    G_ref, V_ref = naive_baseline(R, 0.9, 5.0, lambda i, t: round(D[i][t] / 0.25))
-    A, G, V = L.hapo_advantages(R, list(range(6)), 6, "distance", sigma=5.0, gamma=0.9, dists=D)
-    A_ref = whiten([gr - vr for gr, vr in zip(G_ref, V_ref)])
-    for a, v, vr, ar in zip(A, V, V_ref, A_ref):
-        np.testing.assert_allclose(v, vr, atol=1e-10)
-        np.testing.assert_allclose(a, ar, atol=1e-10)
-    with pytest.raises(ValueError, match="dists"):
-        L.hapo_advantages(R, list(range(6)), 6, "distance")
-
-
-def test_return_correlation_is_pearsons():
-    rng = np.random.default_rng(17)
-    G, f = [rng.normal(size=n) for n in (5, 9)], [rng.uniform(size=n) for n in (5, 9)]
-    g, x = np.concatenate(G), np.concatenate(f)
-    expect = ((g - g.mean()) * (x - x.mean())).sum() / math.sqrt(
-        ((g - g.mean()) ** 2).sum() * ((x - x.mean()) ** 2).sum()
-    )
-    assert L.correlation(G, f) == pytest.approx(expect, abs=1e-12)
-    # a constant: no correlation, not nan
-    assert L.correlation([np.ones(4)], [np.arange(4)]) == 0.0
-
-
-def test_timestep_kernel_limits():
-    rng = np.random.default_rng(7)
-    R = ragged(rng, 8, lo=5, hi=30)
-    wide = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e7, gamma=0.95)[2]
-    const = L.hapo_advantages(R, list(range(8)), 8, "constant", gamma=0.95)[2]
-    for a, b in zip(wide, const):
-        np.testing.assert_allclose(a, b, atol=1e-6)
-    narrow = L.hapo_advantages(R, list(range(8)), 8, "timestep", sigma=1e-2, gamma=0.95)[2]
-    G = [returns(r, 0.95) for r in R]
-    for i, v in enumerate(narrow):
-        for t in range(len(v)):
-            others = [g[t] for j, g in enumerate(G) if j != i and len(g) > t]
-            if others:
-                assert v[t] == pytest.approx(np.mean(others), abs=1e-9)
-
-
-def test_degenerate_buffers_give_finite_documented_values():
-    one = [np.array([1.0, 2.0, -1.0])]
-    A, G, V = L.hapo_advantages(one, [0], 1, "timestep")
-    np.testing.assert_allclose(V[0], 0.0)                      # nobody to leave out to: no baseline
-    np.testing.assert_allclose(G[0], returns(one[0], 0.95))
-    assert np.all(np.isfinite(A[0]))
-    same = [np.r_[np.zeros(k - 1), 1.0] for k in (2, 4, 7, 4, 9)]   # gamma = 1: every G_t is 1
-    A, _, _ = L.hapo_advantages(same, list(range(5)), 5, "timestep", gamma=1.0)
-    assert all(np.allclose(a, 0, atol=1e-6) for a in A)          # equal returns: zero advantage
-    short = [np.array([x]) for x in (1.0, -1.0, 3.0)]
-    A, _, V = L.hapo_advantages(short, [0, 1, 2], 3, "timestep")
-    np.testing.assert_allclose([v[0] for v in V], [1.0, 2.0, 0.0])
-    assert all(np.all(np.isfinite(a)) for a in A)
-    # steps only one trajectory reached
-    lone = [np.ones(3), np.ones(300)]
-    A, _, V = L.hapo_advantages(lone, [0, 1], 2, "timestep", sigma=1.0)
-    assert np.all(np.isfinite(V[1])) and np.all(np.isfinite(A[1])) and V[1][-1] == 0.0
-
-
-# ------------------------------------------------------------ PPO
-def _ppo_inputs(seed, n=64, trajs=4):
-    g = torch.Generator().manual_seed(seed)
-    logits = torch.randn(n, 4, generator=g, requires_grad=True)
-    actions = torch.randint(0, 4, (n,), generator=g)
-    adv = torch.randn(n, generator=g)
-    lens = np.array_split(np.arange(n), trajs)
-    weight = torch.cat([torch.full((len(x),), 1 / (trajs * len(x))) for x in lens])
-    return logits, actions, adv, weight
-
-
-def _ppo_loss(logits, actions, old, adv, ref, weight, gen=None, cov_ratio=L.COV_RATIO):
-    """The objective of one process: ppo_terms, ClipCov over the same steps, the weighted sum."""
-    pg, kl, steps = L.ppo_terms(logits, actions, old, adv, ref)
-    frozen = L.clipcov(steps, gen, cov_ratio)
-    return L.ppo_loss(pg, kl, weight, frozen), L.ppo_stats(steps, frozen)
-
-
-def test_at_theta_old_the_gradient_is_the_plain_policy_gradient():
-    logits, actions, adv, weight = _ppo_inputs(0)
-    logp_all = torch.log_softmax(logits, -1)
-    old = logp_all.gather(1, actions[:, None])[:, 0].detach()
-    loss, _ = _ppo_loss(logits, actions, old, adv, logp_all.detach(), weight, cov_ratio=0)
-    (g,) = torch.autograd.grad(loss, logits)
-    # Eq. (11)
-    pg = -(weight * adv * torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]).sum()
-    (g_ref,) = torch.autograd.grad(pg, logits)
-    torch.testing.assert_close(g, g_ref, atol=1e-7, rtol=1e-5)
-
-
-def _single(ratio, a, cov_ratio=0):
-    logit = torch.zeros(1, 4, requires_grad=True)
-    logp = torch.log_softmax(logit, -1)[0, 1].detach()
-    old = logp - math.log(ratio)
-    loss, s = _ppo_loss(
-        logit,
-        torch.tensor([1]),
-        old[None],
-        torch.tensor([a]),
-        torch.log_softmax(logit, -1).detach(),
-        torch.ones(1),
-        cov_ratio=cov_ratio,
-    )
-    (g,) = torch.autograd.grad(loss, logit)
-    return loss.item(), g.abs().sum().item(), s
-
-
-def test_clip_bounds_are_asymmetric():
-    assert _single(1.25, 1.0)[1] > 0 and _single(1.30, 1.0)[1] == 0          # upper bound 1 + 0.28
-    assert _single(1.30, 1.0)[0] == pytest.approx(-1.28, abs=1e-6)
-    assert _single(0.85, -1.0)[1] > 0 and _single(0.75, -1.0)[1] == 0          # lower bound 1 - 0.2
-    assert _single(0.75, -1.0)[0] == pytest.approx(0.8, abs=1e-6)
-
-
-def test_dual_clip_caps_the_loss_of_negative_advantages():
-    loss, grad, _ = _single(10.0, -0.5)
-    assert loss == pytest.approx(3 * 0.5, abs=1e-6) and grad == 0              # not 10 * 0.5
-    # below the cap: unclipped
-    assert _single(2.0, -0.5)[0] == pytest.approx(2.0 * 0.5, abs=1e-6)
-    # positive A: ordinary clip
-    assert _single(10.0, 0.5)[0] == pytest.approx(-1.28 * 0.5, abs=1e-6)
-
-
-def _one_step_grad(ratio, a):
-    """The gradient of -A rho at one step (the unclipped surrogate), by autograd: the reference."""
-    logit = torch.zeros(1, 4, requires_grad=True)
-    logp = torch.log_softmax(logit, -1)[0, 1]
-    old = logp.detach() - math.log(ratio)
-    (g,) = torch.autograd.grad(-a * torch.exp(logp - old), logit)
-    return g.abs().sum().item()
-
-
-def test_the_dual_clip_and_clipcov_together():
-    """Where the clips meet. The lower clip binds only A < 0, so A > 0 with rho < 0.8 keeps the full
-    gradient of -A rho; the upper clip binds only A > 0, so for A < 0 and 1.28 < rho < 3 the loss is
-    -A rho with its gradient, and past rho = 3 the dual clip makes it the constant -3 A. ClipCov's
-    candidates are the steps the PPO clip did not clip (as verl decides), which a dual-capped
-    step is not: it can be chosen, and choosing it changes no gradient (it has none), so the two
-    never act on the same step's gradient."""
-    for ratio, a in ((0.6, 1.0), (0.75, 2.0), (1.5, -1.0), (2.9, -0.5)):
-        loss, grad, _ = _single(ratio, a)
-        assert loss == pytest.approx(-a * ratio, abs=1e-6)
-        assert grad == pytest.approx(_one_step_grad(ratio, a), rel=1e-5) and grad > 0
-    # three steps: 0 dual-capped (A < 0, rho 5), 1 clipped by the upper bound (A > 0, rho 1.5),
-    # 2 unclipped (rho 1); 0 and 1 have covariance 1.9 (in ClipCov's (1, 5)), 2 near 0, so step 0
-    # is the one candidate
-    logits = torch.log(torch.tensor([[0.1, 0.3, 0.3, 0.3], [0.7, 0.1, 0.1, 0.1],
-                                     [0.25, 0.25, 0.25, 0.25]]))
-    logits.requires_grad_(True)
-    actions = torch.tensor([0, 0, 0])
-    logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
-    old = logp - torch.log(torch.tensor([5.0, 1.5, 1.0]))
-    adv = torch.tensor([-2.0, 2.0, 0.1])
-    ref = torch.log_softmax(logits, -1).detach()
-    pg, kl, steps = L.ppo_terms(logits, actions, old, adv, ref)
-    assert steps.clipped.tolist() == [0.0, 1.0, 0.0]                # step 0 is not PPO-clipped
-    frozen = L.clipcov(steps, torch.Generator().manual_seed(0), ratio=0.5)
-    assert frozen.tolist() == [True, False, False]                # ... so ClipCov may choose it
-    assert pg[0].item() == pytest.approx(6.0)                     # -3 A: the dual cap ...
-    (g0,) = torch.autograd.grad(pg[0], logits, retain_graph=True)
-    assert torch.count_nonzero(g0) == 0                            # ... whose gradient is none
-    weight = torch.full((3,), 1 / 3)
-
-    def grad(mask):
-        loss = L.ppo_loss(pg, kl, weight, torch.tensor(mask))
-        return torch.autograd.grad(loss, logits, retain_graph=True)[0]
-    none = grad([False, False, False])
-    torch.testing.assert_close(grad([True, False, False]), none, rtol=0, atol=0)  # no change
-    assert not torch.allclose(grad([False, False, True]), none)   # freezing step 2 would change
-
-
-def test_the_ppo_update_applies_the_gradient_of_the_plain_objective(monkeypatch):
-    """ppo_update's gradient, ClipCov off, is autograd's of Eq. (11) written here per step from the
-    definitions: min(rho A, clip(rho, 1 - 0.2, 1 + 0.28) A), for A < 0 at least 3 A (the dual
-    clip), minus 0.001 KL(pi || pi_ref) over the four actions, weighted 1 / (B |tau_i|) within each
-    minibatch of B = 4; ragged trajectories, ratios over [0.1, 10], advantages of both signs."""
-    pol, ref = _walker(6), _walker(7)
-    trajs = L.rollout(pol, [1_000_550 + i for i in range(8)], range(8), 30, L.Config().delta,
-                      rows=8, record=True)
-    assert len({len(t["actions"]) for t in trajs}) >= 3
-    rng = np.random.default_rng(0)
-    for t in trajs:  # pi_old: the recorded policy's log-probs shifted so rho spans [0.1, 10]
-        t["logp"] = t["logp"] - rng.uniform(np.log(0.1), np.log(10), len(t["logp"]))
-    A = [rng.normal(0, 1.5, len(t["actions"])) for t in trajs]
-    seen = []
-
-    class Recorder:  # an optimiser that records the gradient it is handed, unclipped
-        def zero_grad(self):
-            pol.zero_grad()
-
-        def step(self):
-            seen.append([p.grad.clone() for p in pol.trainable()])
-    monkeypatch.setattr(L, "clipcov", lambda terms, gen=None: torch.zeros_like(terms.clipped) > 0)
-    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda params, norm: torch.tensor(0.0))
-    order = np.array([3, 0, 7, 5, 1, 6, 2, 4])
-    L.ppo_update(pol, ref, Recorder(), trajs, A, order, None)
-    assert len(seen) == 2
-    rho_all = []
-    for mb, got in zip((order[:4], order[4:]), seen):
-        J = 0.0
-        for i in mb:
-            t = trajs[i]
-            logits, is_act, _ = pol([t])
-            logp = torch.log_softmax(logits[is_act], -1)
-            with torch.no_grad():
-                logp_ref = torch.log_softmax(ref([t])[0][is_act], -1)
-            a = torch.as_tensor(t["actions"])
-            adv = torch.as_tensor(A[i], dtype=torch.float32)
-            rho = torch.exp(logp.gather(1, a[:, None])[:, 0] - torch.as_tensor(t["logp"]).float())
-            rho_all.append(rho.detach())
-            obj = torch.minimum(rho * adv, torch.clamp(rho, 0.8, 1.28) * adv)
-            obj = torch.where(adv < 0, torch.maximum(obj, 3.0 * adv), obj)
-            kl = (logp.exp() * (logp - logp_ref)).sum(-1)
-            J = J + (obj - 1e-3 * kl).sum() / (len(mb) * len(a))
-        expect = torch.autograd.grad(-J, pol.trainable())
-        for g, e in zip(got, expect):
-            torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-7)
-    rho = torch.cat(rho_all)
-    assert rho.min() < 0.2 and rho.max() > 5 and (rho > 3).any()   # both clips and the dual clip
-
-
-def test_kl_is_the_full_kl_over_the_four_actions():
-    logits, actions, adv, weight = _ppo_inputs(1)
-    ref = torch.log_softmax(torch.randn(64, 4, generator=torch.Generator().manual_seed(5)), -1)
-    p, q = torch.softmax(logits, -1).detach().numpy(), ref.exp().numpy()
-    kl = (p * np.log(p / q)).sum(1)
-    old = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
-    loss, s = _ppo_loss(logits, actions, old, adv, ref, weight, cov_ratio=0)
-    assert s["kl"] == pytest.approx(kl.mean(), rel=1e-5)
-    no_kl, _ = _ppo_loss(
-        logits, actions, old, adv, torch.log_softmax(logits, -1).detach(), weight, cov_ratio=0
-    )
-    assert (loss - no_kl).item() == pytest.approx(L.KL_BETA * (weight.numpy() * kl).sum(), rel=1e-4)
-
-
-def test_clipcov_detaches_a_few_unclipped_high_covariance_steps():
-    n = 10_000
-    g = torch.Generator().manual_seed(2)
-    logits = torch.randn(n, 4, generator=g, requires_grad=True)
-    actions = torch.randint(0, 4, (n,), generator=g)
-    logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0].detach()
-    adv = torch.randn(n, generator=g) * 3
-    # 30 % of steps are clipped
-    old = logp - torch.where(torch.rand(n, generator=g) < 0.3, 0.5, 0.0)
-    weight = torch.full((n,), 1 / n)
-    loss, s = _ppo_loss(
-        logits, actions, old, adv,
-        torch.log_softmax(logits, -1).detach(),
-        weight,
-        torch.Generator().manual_seed(0),
-    )
-    per_step = torch.autograd.grad(loss, logits)[0].abs().sum(1)
-    cov = (adv - adv.mean()) * (logp - logp.mean())
-    ratio = torch.exp(logp - old)
-    clipped = -adv * torch.clamp(ratio, 0.8, 1.28) > -adv * ratio
-    zero = per_step < 1e-7                          # only the KL round-off remains there
-    k = max(1, int(2e-4 * n))
-    assert s["cov_frac"] * n == pytest.approx(k)
-    dead = zero & ~clipped                        # zero gradient but not explained by the PPO clip
-    assert int(dead.sum()) == k
-    assert torch.all((cov[dead] > 1) & (cov[dead] < 5))
-
-
-# ------------------------------------------------------------ stages and CLI
-TINY = [
-    "--demos", "6", "--sft-steps", "25", "--batch", "3", "--eval-episodes", "4", "--seed", "3",
-    "--views", "300", "--pretrain-steps", "30", "--ranks", "1",
-]
-
-
-@pytest.fixture(scope="module")
-def sft_run(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("run"))
-    return out, L.main(["--stage", "sft", "--out", out] + TINY)
-
-
-def test_tiny_sft_run_lowers_the_loss_and_writes_a_loadable_checkpoint(sft_run):
-    out, summary = sft_run
-    assert summary["loss_last"] < summary["loss_first"]
-    policy, ck = L.load_checkpoint(os.path.join(out, "sft.pt"), "cpu", "")
-    assert ck["stage"] == "sft" and ck["step"] == 25 and "optimizer" in ck
-    with open(os.path.join(out, "sft.jsonl")) as f:
-        last = json.loads(f.readlines()[-1])
-    assert last == json.loads(json.dumps(summary))
-    for m in (summary["untrained"], summary["trained"]):
-        assert m["episodes"] == 4 and sum(b["episodes"] for b in m["bins"].values()) == 4
-    # demos come from the cache now
-    again = L.main(["--stage", "sft", "--out", out] + TINY)
-    assert {k: v for k, v in again.items() if k != "seconds"} == {
-        k: v for k, v in summary.items() if k != "seconds"
-    }
-
-
-def _copy_caches(src, dst, names=("demos-", "encoder-")):
-    """The run folder's demonstrations and encoder (and whatever else names) into another one."""
-    for f in os.listdir(src):
-        if f.startswith(names):
-            with open(os.path.join(src, f), "rb") as a, open(os.path.join(dst, f), "wb") as b:
-                b.write(a.read())
-
-
-def _sft_record(out):
-    """A run folder's imitation losses and its sft.pt weights."""
-    with open(os.path.join(out, "sft.jsonl")) as f:
-        losses = [r["loss"] for r in map(json.loads, f) if "step" in r]
-    return losses, torch.load(os.path.join(out, "sft.pt"), weights_only=True)["model"]
-
-
-def _assert_same_sft(out, reference):
-    (losses, weights), (ref_losses, ref_weights) = _sft_record(out), _sft_record(reference)
-    np.testing.assert_allclose(losses, ref_losses, rtol=0, atol=1e-5)
-    assert weights.keys() == ref_weights.keys()
-    for k in weights:
-        torch.testing.assert_close(weights[k], ref_weights[k], rtol=0, atol=1e-5)
-
-
-def _encoder_weights(path, prefix="encoder."):
-    state = torch.load(path, weights_only=True)
-    state = state.get("model", state.get("encoder"))
-    return (
-        {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)} if prefix else state
-    )
-
-
-TINY_RL = ["--stage", "rl", "--episodes", "16", "--eval-episodes", "4", "--ranks", "1"]
-
-
-@pytest.fixture(scope="module")
-def rl_run(sft_run):
-    out, _ = sft_run
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(L, "RL_STEPS", 40)                      # short rollouts: a quick test
-        return L.main(TINY_RL + ["--out", out])
-
-
-def test_tiny_rl_run(sft_run, rl_run, monkeypatch):
-    out, sft = sft_run
-    assert set(sft["encoder_accuracy"]) == {"object", "wall"}
-    assert 0 < sft["pretrain_seconds"] < sft["seconds"]
-    summary = rl_run
-    assert summary["episodes"] == 16 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
-    # every kernel, on the same buffers
-    assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)
-    assert summary["value_error"] == summary["value_error_by_kernel"]["timestep"]
-    assert os.path.exists(os.path.join(out, "rl-timestep-s30.pt"))
-    with open(os.path.join(out, "rl-timestep-s30.jsonl")) as f:
-        lines = [json.loads(x) for x in f]
-    assert lines[0]["update"] == 1 and {
-        "sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200",
-        "ve_by_kernel",
-    } <= set(lines[0])
-    assert lines[-1]["stage"] == "rl"
-    # the run's correlation: the updates' mean
-    ups = [x for x in lines if "update" in x]
-    assert summary["return_correlation"] == pytest.approx(
-        dict(
-            timestep=np.mean([x["corr_t"] for x in ups]),
-            distance=np.mean([x["corr_d"] for x in ups]),
-        )
-    )
-    assert all(-1 <= x["corr_t"] <= 1 and -1 <= x["corr_d"] <= 1 for x in ups)
-    # the vision encoder stays frozen: bit-identical in the pretraining cache, after SFT and RL
-    [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
-    pretrained = _encoder_weights(os.path.join(out, cache), prefix="")
-    for ck in ("sft.pt", "rl-timestep-s30.pt"):
-        after = _encoder_weights(os.path.join(out, ck))
-        assert after.keys() == pretrained.keys() and all(
-            torch.equal(after[k], pretrained[k]) for k in after
-        )
-    ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
-    policy = L.Policy()
-    policy.load_state_dict(ck["model"])
-    # the untrained policy, seeded as stage_sft seeds it, is the one imitation began from ...
-    start = L.fresh_policy(L.parse_args(TINY), torch.device("cpu"), policy.encoder)
-    assert L.digest(start.state_dict()) == ck["start"]
-    for name, w in start.state_dict().items():  # ... and all but the frozen encoder learned
-        assert torch.equal(w, ck["model"][name]) == name.startswith("encoder."), name
-    monkeypatch.setattr(L, "RL_STEPS", 40)
-    d = L.main(
-        [
-            "--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "1", "--kernel",
-            "distance", "--ranks", "1",
-        ]
-    )
-    assert (
-        d["row"] == "HAPO (distance, 30)"
-        and d["sigma"] == 30
-        and os.path.exists(os.path.join(out, "rl-distance-s30.pt"))
-    )
-    assert d["value_error"] == d["value_error_by_kernel"]["distance"]
-
-
+# ============================================================ appendix B: the machinery
+# Caches, ranks (torch.distributed on localhost) against one process, Ctrl-C, the returns'
+# correlation, evaluation records and the table, bad checkpoints and options as one clear line,
+# pictures, the bench.
+
+# ------------------------------------------------------------ caches
 def test_each_setting_a_cache_depends_on_changes_its_key_and_no_other_does(monkeypatch):
     cfg = L.parse_args(TINY)
     enc, demos = L.encoder_key(cfg), L.demos_key(cfg)
@@ -1458,10 +1632,10 @@ def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(
     with pytest.raises(
         SystemExit, match="vision encoder in .* is not the one its policy learned on.*--stage sft"
     ):
-        L.main(["--stage", "rl", "--out", str(tmp_path), "--ranks", "1"])
+        L.main(["--stage", "rl", "--out", str(tmp_path), "--device", "cpu", "--ranks", "1"])
 
 
-# ------------------------------------------------------------ ranks (torch.distributed, gloo)
+# ------------------------------------------------------------ ranks and interrupts
 def _hapo_update():
     """Rank-side: this rank's share of 16 short rollouts (4 groups of 4), gathered; HAPO advantages;
     one PPO pass with SGD. Returns (advantages, gradient norm of each minibatch, parameters after).
@@ -1661,12 +1835,28 @@ def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_progress_line(m
     L._interrupt(signal.SIGTERM, None)                # while saving: nothing raised
 
 
+# ------------------------------------------------------------ metrics, evaluation, the table
+def test_return_correlation_is_pearsons():
+    rng = np.random.default_rng(17)
+    G, f = [rng.normal(size=n) for n in (5, 9)], [rng.uniform(size=n) for n in (5, 9)]
+    g, x = np.concatenate(G), np.concatenate(f)
+    expect = ((g - g.mean()) * (x - x.mean())).sum() / math.sqrt(
+        ((g - g.mean()) ** 2).sum() * ((x - x.mean()) ** 2).sum()
+    )
+    assert L.correlation(G, f) == pytest.approx(expect, abs=1e-12)
+    # a constant: no correlation, not nan
+    assert L.correlation([np.ones(4)], [np.arange(4)]) == 0.0
+
+
 def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsys):
     """--stage eval: each evaluation seed's table (seed 3's is the SFT stage's own, which ran with
-    --seed 3), their mean and spread, and one JSON line."""
+    --seed 3, read back from its record), their mean and spread, and one JSON line. On copies of
+    the fixture's checkpoint and record: eval adds to the record beside its checkpoint."""
     out, sft = sft_run
-    L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", os.path.join(out, "sft.pt"),
-            "--eval-seeds", "4", "--eval-episodes", "4", "--ranks", "1"])
+    _copy_caches(out, tmp_path, ("sft.pt", "sft.eval.json"))
+    ck = str(tmp_path / "sft.pt")
+    L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", ck, "--eval-seeds", "4",
+            "--eval-episodes", "4", "--device", "cpu", "--ranks", "1"])
     printed = capsys.readouterr().out
     assert "note:" not in printed                              # scored at its own delta
     line = json.loads(printed.strip().splitlines()[-1])
@@ -1677,69 +1867,15 @@ def test_eval_scores_a_checkpoint_over_evaluation_seeds(sft_run, tmp_path, capsy
     assert line["std"]["sr"] == pytest.approx(np.std(sr, ddof=1))
     far = [m["bins"][">200"]["spl"] for m in line["seeds"]]
     assert line["mean"]["bins"][">200"]["spl"] == pytest.approx(np.mean(far))
-    with open(os.path.join(out, "sft.eval.json")) as f:        # beside the checkpoint
+    with open(tmp_path / "sft.eval.json") as f:                # beside the checkpoint
         rec = json.load(f)
-    policy = L.load_checkpoint(os.path.join(out, "sft.pt"), torch.device("cpu"), "")[0]
+    policy = L.load_checkpoint(ck, torch.device("cpu"), "")[0]
     for k in (0, 3):                                            # the episodes, rolled out here
         eps = L.rollout(policy, range(4), [(k, s) for s in range(4)], L.EVAL_STEPS, 0.995)
         assert rec["per_episode"][k]["steps"] == [int(e["steps"]) for e in eps]
-    _copy_caches(out, tmp_path, ("sft.pt",))                   # its record is written beside it
-    L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", str(tmp_path / "sft.pt"),
-            "--eval-seeds", "1", "--eval-episodes", "1", "--ranks", "1", "--delta", "0.99"])
+    L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", ck, "--eval-seeds", "1",
+            "--eval-episodes", "1", "--device", "cpu", "--ranks", "1", "--delta", "0.99"])
     assert "note: --delta 0.99 here; " in capsys.readouterr().out        # trained at 0.995
-
-
-def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypatch):
-    """--eval-every 1 over two updates: the held-out table after update 1 is the final table of a
-    run of one update (the first update is the same in both)."""
-    out, _ = sft_run
-    _copy_caches(out, tmp_path, ("sft.pt",))
-    monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts and
-    monkeypatch.setattr(L, "EVAL_STEPS", 40)                 # evaluations: a quick test
-    rl = TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1"]
-    def first_update():
-        with open(tmp_path / "rl-timestep-s30.jsonl") as f:
-            recs = [json.loads(x) for x in f]
-        return recs, {k: v for k, v in recs[0].items() if k not in ("seconds", "rollout_share")}
-    scored = {}                                              # label: the weights it scored
-    real = L.evaluate
-    def evaluate(policy, cfg, label):
-        scored[label] = L.digest(policy.state_dict())
-        return real(policy, cfg, label)
-    monkeypatch.setattr(L, "evaluate", evaluate)
-    two = L.main(rl + ["--episodes", "32", "--eval-every", "1"])
-    recs, update = first_update()
-    assert [r["eval"] for r in recs if "eval" in r] == two["evals"]
-    one = L.main(rl)
-    assert first_update()[1] == update                       # the same first update ...
-    assert [e["update"] for e in two["evals"]] == [1] and list(scored) == ["update 1"]
-    weights = torch.load(tmp_path / "rl-timestep-s30.pt", weights_only=True)["model"]
-    assert scored["update 1"] == L.digest(weights)           # ... so the same weights were scored
-    assert {k: v for k, v in two["evals"][0].items() if k != "update"} == one["after"]
-
-
-def test_outcome_rewards_are_one_at_the_end_of_a_success():
-    for success, last in ((True, 1.0), (False, 0.0)):
-        r = L.outcome_rewards(dict(actions=np.ones(7, int), success=success))
-        assert r.tolist() == [0.0] * 6 + [last]
-    assert L.outcome_rewards(dict(actions=np.ones(1, int), success=True)).tolist() == [1.0]
-
-
-def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path, monkeypatch, capsys):
-    """--reward sparse (the REINFORCE++ row): each rollout's return is its success, 1 or 0. (Begun
-    from an sft.pt an interrupted run left, which the stage says.)"""
-    out, _ = sft_run
-    ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
-    torch.save(dict(ck, interrupted=True), tmp_path / "sft.pt")
-    monkeypatch.setattr(L, "RL_STEPS", 40)
-    monkeypatch.setattr(L, "EVAL_STEPS", 40)
-    s = L.main(TINY_RL + ["--out", str(tmp_path), "--eval-episodes", "1", "--kernel", "constant",
-                          "--reward", "sparse"])
-    assert f"note: {tmp_path / 'sft.pt'} is from an interrupted run" in capsys.readouterr().out
-    assert s["row"] == "REINFORCE++ (sparse)" and s["reward"] == "sparse"
-    with open(tmp_path / "rl-constant-sparse.jsonl") as f:
-        [update] = [r for r in map(json.loads, f) if "update" in r]
-    assert update["ret"] == pytest.approx(update["sr"] / 100)  # the mean return is the SR
 
 
 def _bootstrap_reference(a, b, rng, n):
@@ -1915,7 +2051,7 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(L, "RL_STEPS", 40)                   # short rollouts and
     monkeypatch.setattr(L, "EVAL_STEPS", 40)                 # evaluations: a quick test
     argv = ["--stage", "table", "--out", str(tmp_path), "--episodes", "16", "--eval-episodes", "1",
-            "--eval-seeds", "2", "--train-seeds", "1", "--ranks", "1"]
+            "--eval-seeds", "2", "--train-seeds", "1", "--device", "cpu", "--ranks", "1"]
     rolled = []                                              # (checkpoint, evaluation seed)
     real_held_out = L.held_out
     monkeypatch.setattr(L, "held_out", lambda policy, cfg, label: rolled.append(label)
@@ -1959,12 +2095,13 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
         assert ve[0] == ve[1] and ve[0]["timestep"]["all"] > 0
 
 
+# ------------------------------------------------------------ checkpoints and the CLI
 def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
     with pytest.raises(SystemExit, match="no checkpoint at .*python longnav.py --stage sft"):
-        L.main(["--stage", "rl", "--out", str(tmp_path)])    # the default ranks: a rank's line
+        L.main(["--stage", "rl", "--out", str(tmp_path), "--device", "cpu", "--ranks", "1"])
     (tmp_path / "sft.pt").write_bytes(b"not a checkpoint at all")
     with pytest.raises(SystemExit, match="not a readable longnav checkpoint"):
-        L.main(["--stage", "rl", "--out", str(tmp_path), "--ranks", "1"])
+        L.main(["--stage", "rl", "--out", str(tmp_path), "--device", "cpu", "--ranks", "1"])
     rl = str(tmp_path / "rl-distance-s30.pt")                 # an RL run's: made by --stage rl
     with pytest.raises(SystemExit, match="no checkpoint at .*rl-distance-s30.pt; make it with: "
                                          "python longnav.py --stage rl --out "):
@@ -2067,6 +2204,7 @@ def test_an_unwritable_run_folder_is_one_clear_line(tmp_path):
         L.main(["--stage", "show", "--out", str(tmp_path / "file" / "runs")])
 
 
+# ------------------------------------------------------------ pictures and the bench
 def _read_png(path):
     """Decode an 8-bit RGB PNG whose rows all use filter 0 (what write_png writes): its signature,
     each row's filter byte and its pixels."""
@@ -2086,12 +2224,12 @@ def test_bench_runs_at_a_tiny_size(sft_run, tmp_path, monkeypatch):
     monkeypatch.setattr(L, "BENCH_TURNS", (5, 10))
     monkeypatch.setattr(L, "BENCH_DEMOS", 3)
     monkeypatch.setattr(L, "EVAL_STEPS", 40)
-    b = L.main(["--stage", "bench", "--out", str(tmp_path), "--eval-episodes", "1"])
+    b = L.main(["--stage", "bench", "--out", str(tmp_path), "--eval-episodes", "1",
+                "--device", "cpu"])
     assert b["env_steps_per_s"] > 0 and set(b["kv_step_ms"]) == set(b["nocache_step_ms"]) == {
         "5", "10"}
     il = b["imitation"]
     assert il["steps_per_s"] > 0 and il["tokens_per_step"] > 0
-    assert il["matmul_share"] == pytest.approx(il["gflops"] / il["matmul_gflops"])
     kept = {p["delta"]: p["kept_fraction"] for p in b["pruning"]}
     assert kept[1.0] == 1.0 and all(p["sr"] is not None for p in b["pruning"])
     policy = L.load_checkpoint(str(tmp_path / "sft.pt"), torch.device("cpu"), "")[0]
@@ -2102,7 +2240,7 @@ def test_bench_runs_at_a_tiny_size(sft_run, tmp_path, monkeypatch):
 
 
 def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
-    s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path)])
+    s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path), "--device", "cpu"])
     house, *_ , start, _ = L.episode(3)
     m, v = _read_png(s["map"])[2], _read_png(s["views"])[2]
     W, H = house.size
@@ -2118,7 +2256,7 @@ def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
 def test_show_with_a_checkpoint_draws_the_policys_walk_beside_the_demonstrators(sft_run, tmp_path):
     out, _ = sft_run
     (tmp_path / "sft.pt").write_bytes(open(os.path.join(out, "sft.pt"), "rb").read())
-    s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path)])
+    s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path), "--device", "cpu"])
     house, *_, start, _ = L.episode(3)
     W, H = house.size
     m = _read_png(s["map"])[2]
