@@ -353,13 +353,13 @@ class _Tabled(L.Policy):
         return self.logits(cat, prev, t)
 
 
-def test_the_rollout_samples_each_row_from_its_own_pi(demos):
+def test_the_rollout_samples_each_row_from_its_own_pi():
     """Eq. (8): each recorded draw is the inverse CDF, under its own row's and step's pi, at the
     next uniform of the episode's own generator (seeded by its key), and its recorded log-prob is
     log pi(a); pooled over every step of many episodes on 8 rows, the counts of the four actions
     match the sum of the steps' probabilities (chi-square, 3 degrees of freedom)."""
     pol = _Tabled()
-    seeds = range(1_000_300, 1_000_340)                 # the demos fixture's houses, built (cached)
+    seeds = range(1_000_300, 1_000_340)  # the demos fixture's houses: cached by the tests above
     eps = L.rollout(pol, seeds, range(40), 40, L.Config().delta, rows=8)
     counts, expected = np.zeros(4), np.zeros(4)
     for key, e in enumerate(eps):
