@@ -20,7 +20,8 @@ Reading guide. The method comes first, in the paper's order; a reader who stops 
 read all of it. A line implementing the paper's equation n ends in "# Eq. (n)", the equation
 written out in the comment above it or in its function's docstring.
   1. The task (Sec. III-A)          NavEnv: reset, step, the dense reward, success and SPL;
-                                    summarize: SR and SPL by horizon bin
+                                    look: a batch of envs' frames in one render; summarize: SR
+                                    and SPL by horizon bin
   2. The rollout (Sec. III-B, IV-A) Encoder: x_t = E(v_t) (Eq. 5); Pruner: the mask m_t (Eq. 6);
                                     Policy.conversation: the multi-turn policy plainly (Eq. 2, 7),
                                     the way in; Policy.tokens: the state s_t (Eq. 7); KVCache,
@@ -157,9 +158,10 @@ TRAIN_SEEDS, EVAL_SEEDS, CHECK_SEEDS = 1_000_000, 0, 500_000  # episode seeds: t
 
 class NavEnv:
     """ObjectNav in a pymunk house, gymnasium-style: reset(seed) -> (obs, info); step(action) ->
-    (obs, reward, terminated, truncated, info). obs: {"rgb": (IMG_H, IMG_W, 3) uint8,
-    "instruction": category index}; info: geodesic "distance" d to the object, "success", "spl",
-    "oracle_horizon", "steps". STOP terminates; max_steps truncates. The paper's appendix reward:
+    (obs, reward, terminated, truncated, info), which is move(action), then look([env]) (a rollout
+    moves each row's env, then renders all their frames at once). obs: {"rgb": (IMG_H, IMG_W, 3)
+    uint8, "instruction": category index}; info: geodesic "distance" d to the object, "success",
+    "spl", "oracle_horizon", "steps". STOP terminates; max_steps truncates. The appendix's reward:
     r_t = -(d_t - d_{t-1}) - 0.01, and 2.5 SPL on the last step, SPL = S l / max(p, l) with p the
     path walked and l the shortest path into the success region (the start's d minus 1 m)."""
 
@@ -174,11 +176,7 @@ class NavEnv:
         self.d = float(self.grid.lookup(self.goal, self.body.pos)[0])
         # the shortest path into the success region (Habitat: to a goal view point)
         self.l = self.d - SUCCESS_M
-        return self._obs(), self._info()
-
-    def _obs(self):
-        rgb, self.seen, _ = render(self.body, self.house)
-        return {"rgb": rgb, "instruction": CATEGORIES.index(self.category)}
+        return look([self])[0], self._info()
 
     @property
     def sees_target(self):
@@ -191,6 +189,11 @@ class NavEnv:
                 "oracle_horizon": self.oracle, "steps": self.steps}
 
     def step(self, action):
+        reward, terminated, truncated, info = self.move(action)
+        return look([self])[0], reward, terminated, truncated, info
+
+    def move(self, action):
+        """step without the frame: (reward, terminated, truncated, info); look sets self.seen."""
         if self.done:
             raise RuntimeError("step() after the episode ended: call reset() first")
         if not isinstance(action, (int, np.integer)) or not 0 <= action < len(ACTIONS):
@@ -211,7 +214,15 @@ class NavEnv:
         info = self._info()
         if self.done:
             reward += SPL_BONUS * info["spl"]                                  # r_T += 2.5 SPL
-        return self._obs(), float(reward), terminated, truncated, info
+        return float(reward), terminated, truncated, info
+
+
+def look(envs):
+    """The observations of a batch of envs, their frames in one render."""
+    frames, seen, _ = render([e.body.house for e in envs], [e.body.pose for e in envs])
+    for e, s in zip(envs, seen):
+        e.seen = s
+    return [{"rgb": f, "instruction": CATEGORIES.index(e.category)} for e, f in zip(envs, frames)]
 
 
 BINS = ("<50", "50-200", ">200")  # the paper's oracle-horizon bins
@@ -361,10 +372,13 @@ class KVCache:
     def begin(self, width):
         """This step writes `width` tokens a row at slots n.. n + width - 1. Returns the mask
         (B, width, L): slot idx sees its row's slots 0..idx, the history and this step's tokens
-        before it, never a stale one (an earlier episode's, or padding the next step overwrites)."""
+        before it, never a stale one (an earlier episode's, or padding the next step overwrites).
+        Additive, 0 where seen and -inf where not: what attention would make of a boolean mask in
+        every layer, made once a step."""
         self.idx = self.n[:, None] + torch.arange(width, device=self.n.device)
         self.end = int(self.idx.max()) + 1  # the last slot written, + 1: what a layer attends to
-        return torch.arange(self.end, device=self.n.device) <= self.idx[:, :, None]
+        seen = torch.arange(self.end, device=self.n.device) <= self.idx[:, :, None]
+        return torch.where(seen, 0.0, -math.inf).to(self.k.dtype)
 
     def insert(self, layer, k, v):
         """Write this step's keys and values (B, width, heads, head_dim) of one layer; return the
@@ -623,13 +637,14 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
             keep = keep.cpu().numpy()
         u = np.array([c["rng"].random() if c else 0.0 for c in cur])  # the episode's own draw
         a = sample(logp.exp().numpy(), u)                                            # Eq. (8)
+        going = []  # the rows whose episodes go on: their next frames, in one render
         for r, c in enumerate(cur):
             if c is None:
                 continue
             if record:
                 c["feats"].append(x[r])
                 c["keep"].append(keep[r])
-            obs, rew, term, trunc, info = envs[r].step(int(a[r]))
+            rew, term, trunc, info = envs[r].move(int(a[r]))
             c["actions"].append(int(a[r]))
             c["logp"].append(float(logp[r, a[r]]))
             c["rewards"].append(rew)
@@ -645,9 +660,11 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
                     sr = 100 * np.mean([o["success"] for o in out if o is not None])
                     progress.update(done, SR=sr)
             else:
-                frames[r] = obs["rgb"]
+                going.append(r)
                 prev[r] = int(a[r])
                 t[r] = t[r] + 1
+        if going:
+            frames[going] = [obs["rgb"] for obs in look([envs[r] for r in going])]
     return out
 
 
@@ -1408,7 +1425,7 @@ class Body:
     def __init__(self, house):
         self.space = pymunk.Space()
         self.space.collision_slop, self.space.collision_bias = 1e-3, 1e-30  # mm slop, stiff
-        self.rays = house.rays  # the same solids as the camera sees them
+        self.house = house  # the world it moves in, as its camera sees it (render)
         for x0, y0, x1, y1, room in house.walls:
             s = pymunk.Segment(self.space.static_body, (x0, y0), (x1, y1), WALL_R)
             s.filter, s.friction = pymunk.ShapeFilter(categories=WALLS), 0.0
@@ -1431,6 +1448,10 @@ class Body:
     @property
     def pos(self):
         return float(self.body.position.x), float(self.body.position.y)
+
+    @property
+    def pose(self):
+        return *self.pos, self.heading
 
     def place(self, x, y, heading):
         self.body.position, self.body.velocity = (x, y), (0, 0)
@@ -1474,12 +1495,13 @@ CEILING = np.array([205, 200, 190.0])
 FLOOR = np.array([95, 85, 75.0])
 _ROWS = np.arange(IMG_H)[:, None] + 0.5
 _COS = np.cos(COL_ANGLES)
-_BACKGROUND = np.where(_ROWS < IMG_H / 2, CEILING, FLOOR)[:, None, :]
-_BACKGROUND = _BACKGROUND.repeat(IMG_W, 1).astype(np.uint8)
 # the camera's colours: per room type its wall colour, then 0.8 of it for walls facing +-x (a
-# shading cue for orientation); then per object category its colour; HEIGHTS alike
-PALETTE = np.array([f * np.array(c, float) for c, _ in ROOM_TYPES.values() for f in (1.0, 0.8)]
-                   + [c for c, _, _ in OBJECTS.values()] + [(0, 0, 0)], float)
+# shading cue for orientation); then per object category its colour; HEIGHTS alike. A fourth
+# channel of 0 makes a pixel one 4-byte word, which render's np.where moves at once
+PALETTE = np.array([f * np.array(c + (0,), float) for c, _ in ROOM_TYPES.values()
+                    for f in (1.0, 0.8)] + [c + (0,) for c, _, _ in OBJECTS.values()] + [(0,) * 4])
+_BACKGROUND = np.pad(np.where(_ROWS < IMG_H / 2, CEILING, FLOOR), ((0, 0), (0, 1)))
+_BACKGROUND = _BACKGROUND.astype(np.uint8).view(np.uint32)    # (IMG_H, 1): ceiling, then floor
 HEIGHTS = np.array([0.0] * 2 * len(ROOM_TYPES) + [h for _, _, h in OBJECTS.values()] + [0.0])
 _HEADINGS = np.radians(np.arange(0, 360, TURN_DEG))
 _RAYS = np.stack([np.stack([np.cos(th + COL_ANGLES), np.sin(th + COL_ANGLES)], 1)  # per heading;
@@ -1495,73 +1517,92 @@ def shade(z):
     return 1.0 / (1.0 + 0.12 * z)  # distance shading: depth cue for a monocular policy
 
 
-def render(body, house):
-    """Raycast 2.5D RGB frame (IMG_H, IMG_W, 3) uint8, what the camera sees of objects (category,
-    hit point, object index), and per column what its ray hit (IMG_W, 4): the object category
-    index in OBJECTS (-1: none), the wall's room type index, the object's and the wall's depth (m).
-    The last are the free labels of perception pretraining.
-
-    One ray per column from the agent's centre, against its body's solids (pymunk's shapes as
-    House.rays writes them), all rays at once in numpy (the tests check each column against
-    pymunk's own segment queries): the nearest wall of each ray, and the nearest object if nearer,
-    so an object shorter than the wall shows the wall above it.
-    Slice heights use the perpendicular distance (no fish-eye)."""
-    x, y = body.pos
-    lo, hi, corners, ends, jamb_of, paint = body.rays
-    n = len(house.walls)
-    d, inv, edges = _RAYS[body.heading], _INV[body.heading], _EDGES[body.heading]  # its rays
-    # only solids not wholly outside one edge of the field of view (a wedge under 180 deg) can be
-    # hit
-    cx, cy = corners[0] - x, corners[1] - y                                    # (4, solids)
-    outside = [(cx * e[0] + cy * e[1] > 0).all(0) for e in edges]             # all 4 corners beyond
-    near = np.nonzero(~(outside[0] | outside[1]))[0]
-    walls, objs = near[near < n], near[near >= n]
+def render(houses, poses):
+    """Raycast 2.5D RGB frames of B views at once, houses (B) and poses (B) of (x, y, heading in
+    TURN_DEG steps, as Body.pose): frames (B, IMG_H, IMG_W, 3) uint8; per view what the camera
+    sees of objects, a (category, hit point, object index) for each column showing one; per
+    column what its ray hit (B, IMG_W, 4): the object category index in OBJECTS (-1: none), the
+    wall's room type index, the object's and the wall's perpendicular depth (m; inf: no object),
+    the free labels of perception pretraining. One ray per column from the agent's centre,
+    against its house's solids (pymunk's shapes as House.rays writes them: the tests check each
+    column against pymunk's own segment queries): the nearest wall, and the nearest object if
+    nearer, so an object shorter than the wall shows the wall above it (no fish-eye). Batched:
+    every view's candidates go into one list, each meets its own view's rays, and a segmented
+    min over the list (np.minimum.reduceat) gives each ray its nearest wall and object; one view
+    at a time computes the same numbers, only with more calls."""
+    B = len(houses)
+    x, y, hd = (np.array(v) for v in zip(*poses))
+    lo, hi, corners, ends, jamb_of, paint = (np.concatenate(a, -1) for a in
+                                             zip(*(h.rays for h in houses)))
+    n = np.array([len(h.walls) for h in houses])
+    size = np.array([len(h.walls) + len(h.objects) for h in houses])
+    of = np.repeat(np.arange(B), size)                        # the view of each solid
+    e_of = np.repeat(np.arange(B), [h.rays[3].shape[1] for h in houses])  # ... of each wall end
+    # only solids not wholly outside one edge of the field of view (a wedge under 180 deg) are hit
+    cx, cy = corners[0] - x[of], corners[1] - y[of]                            # (4, solids)
+    nx, ny = _EDGES[hd[of]].T      # (solids, edge, x|y) reversed: each (2 edges, solids)
+    beyond = cx[:, None] * nx + cy[:, None] * ny > 0                # (4 corners, 2 edges, solids)
+    near = np.flatnonzero(~beyond.all(0).any(0))            # not all 4 corners beyond one edge
+    near_of = of[near]
+    ix, iy = _INV[hd[near_of], :, 0], _INV[hd[near_of], :, 1]                 # (near, W)
     # rectangles, by slabs: a ray enters a box where it has entered both its x and its y extent
-    ax, bx = (lo[0, near] - x) * inv[:, :1], (hi[0, near] - x) * inv[:, :1]  # (W, near solids)
-    ay, by = (lo[1, near] - y) * inv[:, 1:], (hi[1, near] - y) * inv[:, 1:]
+    ax, bx = (lo[0, near] - x[near_of])[:, None] * ix, (hi[0, near] - x[near_of])[:, None] * ix
+    ay, by = (lo[1, near] - y[near_of])[:, None] * iy, (hi[1, near] - y[near_of])[:, None] * iy
     t_in = np.maximum(np.minimum(ax, bx), np.minimum(ay, by))
     t_out = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
-    t = np.where((t_out >= t_in) & (t_out > 0), np.maximum(t_in, 0), np.inf)
+    box_t = np.where((t_out >= t_in) & (t_out > 0), np.maximum(t_in, 0), np.inf)
     # the walls' rounded ends: discs of radius WALL_R, the nearer of a ray's two crossings
-    ex, ey = ends[0] - x, ends[1] - y
-    reach = np.all([ex * e[0] + ey * e[1] < WALL_R for e in edges], 0)     # a disc within reach
-    jambs = np.nonzero(reach)[0]
-    ex, ey = ex[jambs], ey[jambs]
-    b = d[:, :1] * ex + d[:, 1:] * ey                                         # (W, ends)
+    ex, ey = ends[0] - x[e_of], ends[1] - y[e_of]
+    nx, ny = _EDGES[hd[e_of]].T
+    jambs = np.flatnonzero((ex * nx + ey * ny < WALL_R).all(0))                # discs within reach
+    ex, ey = ex[jambs][:, None], ey[jambs][:, None]
+    d = _RAYS[hd[e_of[jambs]]]                                                # (jambs, W, 2)
+    b = d[..., 0] * ex + d[..., 1] * ey
     q = b * b - (ex * ex + ey * ey - WALL_R ** 2)
-    disc = np.where((q >= 0) & (b >= 0), b - np.sqrt(np.abs(q)), np.inf)
-    wall_t = np.concatenate([t[:, :len(walls)], disc], 1)                     # a jamb as its wall
-    obj_t = np.concatenate([t[:, len(walls):], np.full((IMG_W, 1), np.inf)], 1)  # last: no object
-    wi = wall_t.argmin(1)
-    oi = obj_t.argmin(1)
-    cols = np.arange(IMG_W)
-    wall_d, obj_d = wall_t[cols, wi], obj_t[cols, oi]
-    # from a column's nearest candidate back to the solid's index in the house: the candidates
-    # were the near walls and then the jambs' walls; the near objects and then "no object" (the
-    # last paint row), counted from the first object
-    wi = np.concatenate([walls, jamb_of[jambs]])[wi]
-    oi = np.append(objs, len(paint) - 1)[oi] - n
-    obj_c = np.where(obj_d < wall_d, paint[n + oi], -1)
-    c = np.nonzero(obj_c >= 0)[0]
-    idx = oi[c].tolist()
-    hit_x = (x + obj_d[c] * d[c, 0]).tolist()
-    hit_y = (y + obj_d[c] * d[c, 1]).tolist()
-    seen = list(zip([house.objects[i].cat for i in idx], hit_x, hit_y, idx))
+    disc_t = np.where((q >= 0) & (b >= 0), b - np.sqrt(np.abs(q)), np.inf)
+    # the list, per view: groups 0 near walls, 1 jambs (each as its wall), 2 near objects, 3 "no
+    # object" (the house's last paint row, -1), which keeps a view's objects never empty for
+    # reduceat (a view in a closed house always has a wall in sight). lexsort orders by view (its
+    # last key leads), then group, and is stable: each group keeps its order, so ties go as argmin
+    # breaks them one view at a time. Segments: 2 view (walls, jambs), 2 view + 1 (objects, none)
+    solid = near - (np.cumsum(size) - size)[near_of]               # the index in its own house
+    view = np.concatenate([near_of, e_of[jambs], np.arange(B)])
+    group = np.concatenate([np.where(solid < n[near_of], 0, 2), np.ones(len(jambs)), [3] * B])
+    order = np.lexsort((group, view))
+    t = np.concatenate([box_t, disc_t, np.full((B, IMG_W), np.inf)])[order]
+    ident = np.concatenate([solid, jamb_of[jambs], size])[order]
+    seg = 2 * view[order] + (group[order] > 1)
+    starts = np.searchsorted(seg, np.arange(2 * B))
+    near_t = np.minimum.reduceat(t, starts)                                    # (2 B, W)
+    # each ray's first candidate at the minimum, as argmin would pick it in one view's list
+    at = np.where(t == near_t[seg], np.arange(len(t))[:, None], len(t))
+    hit = ident[np.minimum.reduceat(at, starts)]
+    # each house's paint rows start after the earlier houses' solids and their -1 rows
+    hit_paint = paint[np.repeat(np.cumsum(size + 1) - size - 1, 2)[:, None] + hit]
+    wall_d, obj_d, wall_c = near_t[0::2], near_t[1::2], hit_paint[0::2]
+    obj_c = np.where(obj_d < wall_d, hit_paint[1::2], -1)       # -1: PALETTE's and HEIGHTS' last
+    hit_x = x[:, None] + obj_d * _RAYS[hd, :, 0]
+    hit_y = y[:, None] + obj_d * _RAYS[hd, :, 1]
+    seen = []
+    for v, h in enumerate(houses):
+        c = np.nonzero(obj_c[v] >= 0)[0]
+        idx = (hit[2 * v + 1, c] - n[v]).tolist()
+        seen.append(list(zip([h.objects[i].cat for i in idx], hit_x[v, c].tolist(),
+                             hit_y[v, c].tolist(), idx)))
     wall_z = np.maximum(wall_d * _COS, 1e-3)                                  # perpendicular depth
     obj_z = np.where(obj_c >= 0, obj_d, np.inf) * _COS
-    wall_c = paint[wi]
-    wall_rgb = PALETTE[wall_c]
-    obj_rgb = PALETTE[obj_c]
-    obj_h = HEIGHTS[obj_c]
-    img = _BACKGROUND                                   # then each column's wall, then object slice
-    for z, h, rgb in ((wall_z, WALL_H, wall_rgb), (obj_z, obj_h, obj_rgb)):
+    # then each column's wall, then its object's slice; a pixel is one 4-byte word (r, g, b, 0)
+    # viewed in place as uint32 and back, so byte order never matters
+    img = _BACKGROUND
+    for z, h, c in ((wall_z, WALL_H, wall_c), (obj_z, HEIGHTS[obj_c], obj_c)):
         top = IMG_H / 2 - FOCAL * (h - CAM_H) / z
         bot = IMG_H / 2 + FOCAL * CAM_H / z
-        colour = (rgb * shade(z)[:, None]).astype(np.uint8)
-        img = np.where(((_ROWS >= top) & (_ROWS < bot))[..., None], colour, img)
+        colour = (PALETTE[c] * shade(z)[..., None]).astype(np.uint8).view(np.uint32)[..., 0]
+        img = np.where((_ROWS >= top[:, None]) & (_ROWS < bot[:, None]), colour[:, None], img)
     n_walls = 2 * len(ROOM_TYPES)
-    labels = np.stack([np.where(obj_c >= 0, obj_c - n_walls, -1), wall_c // 2, obj_z, wall_z], 1)
-    return img, seen, labels
+    labels = np.stack([np.where(obj_c >= 0, obj_c - n_walls, -1), wall_c // 2, obj_z, wall_z], -1)
+    img = img.view(np.uint8).reshape(B, IMG_H, IMG_W, 4)
+    return np.stack([img[..., k] for k in range(3)], -1), seen, labels  # faster than [..., :3]
 
 
 # ---------------------------------------------------------------- episodes, the demonstrator
@@ -1778,16 +1819,12 @@ def random_views(seed, strips):
     rng = np.random.default_rng(seed)
     house = make_house(rng)
     free = np.argwhere(Grid(house).free)
-    body = Body(house)
-    frames = []
-    cols = []
+    poses = []
     for iy, ix in free[rng.integers(len(free), size=VIEWS_PER_HOUSE)]:
         x, y = (ix + rng.uniform(0.25, 0.75)) * CELL, (iy + rng.uniform(0.25, 0.75)) * CELL
-        body.place(x, y, int(rng.integers(360 // TURN_DEG)))
-        img, _, c = render(body, house)
-        frames.append(img)
-        cols.append(c)
-    return np.stack(frames), strip_labels(np.stack(cols), strips)
+        poses.append((x, y, int(rng.integers(360 // TURN_DEG))))
+    frames, _, cols = render([house] * len(poses), poses)
+    return frames, strip_labels(cols, strips)
 
 
 def encoder_loss(pred, y):
@@ -1849,10 +1886,7 @@ def pretrain_encoder(cfg, device):
 
 
 # ======================================================================= appendix B: the machinery
-# What the method calls but a reader of the paper can skip: data-parallel ranks and their launcher,
-# caches and checkpoints, metrics and progress lines, evaluation seeds and the table, pictures,
-# the bench and the CLI.
-
+# What the method calls but a reader of the paper can skip (the reading guide lists its sections).
 # ---------------------------------------------------------------- data-parallel ranks
 # Every rank runs this same program on its share of the episodes and gradients; these helpers put
 # the shares back together in rank order, so each rank holds what one process would have held.
@@ -1866,11 +1900,9 @@ def n_ranks():
 
 
 def my_share(items, sizes=None):
-    """This rank's share of a list: contiguous, in rank order; given sizes, balanced (the largest
-    first, each to the rank with the least so far)."""
+    """This rank's share of a list: contiguous, in rank order; given sizes, balanced greedily."""
     if sizes is None:
-        cut = [len(items) * r // n_ranks() for r in range(n_ranks() + 1)]
-        return items[cut[rank()]:cut[rank() + 1]]
+        return items[len(items) * rank() // n_ranks():len(items) * (rank() + 1) // n_ranks()]
     load = [0] * n_ranks()
     mine = []
     for i in sorted(range(len(items)), key=lambda i: -sizes[i]):
@@ -1923,10 +1955,9 @@ def broadcast_weights(module):
 
 
 def apply_grads(policy, opt, loss):
-    """One optimiser step on `loss` (imitation's and PPO's): the gradients summed over the ranks
-    (each rank's loss is its share of the batch's), clipped to norm 1. Returns the norm before
-    clipping. Where we depart from the paper: it names no clipping; ours bounds every step (verl's
-    actor clips at 1.0 by default)."""
+    """One optimiser step on `loss` (imitation's and PPO's), the ranks' gradients summed and
+    clipped to norm 1; returns the norm before clipping. Where we depart from the paper: it names
+    no clipping; ours bounds every step (verl's actor clips at 1.0 by default)."""
     opt.zero_grad()
     loss.backward()
     sync_grads(policy)
@@ -1953,10 +1984,9 @@ def _interrupt(signum, frame):
     """The first Ctrl-C or SIGTERM raises KeyboardInterrupt; a second must not cut the saving
     short. One a finalizer swallows is raised again at the next progress line."""
     global _interrupted
-    if _interrupted:
-        return
-    _interrupted = True
-    raise KeyboardInterrupt
+    if not _interrupted:
+        _interrupted = True
+        raise KeyboardInterrupt
 
 
 def quiet_swallowed_interrupts():
@@ -2066,12 +2096,12 @@ WORLD_CODE = (Obj, House, make_house, _place, surface_distance, Grid, goal_field
               render)
 WORLD_CONSTANTS = ("ACTIONS", "STEP_M", "TURN_DEG", "AGENT_R", "CAM_H", "HFOV_DEG", "SUCCESS_M",
                    "EVAL_STEPS", "SLACK", "SPL_BONUS", "ROOM_M", "WALL_R", "WALL_H", "DOOR_M",
-                   "CELL", "GRID_SIZES", "EXTRA_DOOR", "FAR_STARTS", "FAR_QUANTILE",
-                   "CATEGORIES", "OBJECTS", "ROOM_TYPES", "STRAY",
-                   "WALLS", "OBJS", "AGENT", "_OFF", "IMG_H", "IMG_W", "FOCAL", "COL_ANGLES",
-                   "CEILING", "FLOOR", "_BACKGROUND", "PALETTE", "HEIGHTS", "_RAYS", "_EDGES",
-                   "_BOTH")
+                   "CELL", "GRID_SIZES", "EXTRA_DOOR", "FAR_STARTS", "FAR_QUANTILE", "CATEGORIES",
+                   "OBJECTS", "ROOM_TYPES", "STRAY", "WALLS", "OBJS", "AGENT", "_OFF", "IMG_H",
+                   "IMG_W", "FOCAL", "COL_ANGLES", "CEILING", "FLOOR", "_BACKGROUND", "PALETTE",
+                   "HEIGHTS", "_RAYS", "_EDGES", "_BOTH")
 _source = lru_cache(maxsize=None)(inspect.getsource)  # it parses the whole file to find a class
+DEMO_ARRAYS = ("frames", "actions", "sees")  # per-step arrays of a demonstration, as cached
 
 
 def cache_key(code, constants, *settings):
@@ -2086,8 +2116,8 @@ def cache_key(code, constants, *settings):
 
 
 def demos_key(cfg):
-    code = WORLD_CODE + (episode, greedy_action, NavEnv, Demonstrator, demonstrate, make_demos,
-                         cached_demos)
+    code = WORLD_CODE + (episode, greedy_action, NavEnv, look, Demonstrator, demonstrate,
+                         make_demos, cached_demos)
     constants = WORLD_CONSTANTS + ("CHECK_P", "CHECK_M", "CHECKS", "TRAIN_SEEDS", "DEMO_ARRAYS")
     return cache_key(code, constants, cfg.seed, cfg.demos)
 
@@ -2097,9 +2127,6 @@ def encoder_key(cfg):
     constants = WORLD_CONSTANTS + ("FEAT", "LABELS", "WHAT", "WALL", "DEPTH", "PRETRAIN_SEEDS",
                                    "VIEWS_PER_HOUSE")
     return cache_key(code, constants, cfg.seed, cfg.views, cfg.pretrain_steps, cfg.strips)
-
-
-DEMO_ARRAYS = ("frames", "actions", "sees")  # per-step arrays of a demonstration, as cached
 
 
 def make_demos(cfg):
@@ -2251,10 +2278,9 @@ class Progress:
             return
         self.last = now
         rate = done / max(now - self.t0, 1e-9)
-        eta = (self.total - done) / max(rate, 1e-9)
         shown = "".join(f" {k} {v:.3g}" for k, v in metrics.items())
         print(f"[{self.label}] {done}/{self.total}{shown} | {rate:.3g} {self.unit}/s | "
-              f"ETA {eta:.0f}s", flush=True)
+              f"ETA {(self.total - done) / max(rate, 1e-9):.0f}s", flush=True)
 
 
 def log_metrics(path, record, mode="a"):
@@ -2293,10 +2319,8 @@ def table(rows):
 def instruction_check(policy, cfg, n):
     """Does the policy read its goal? The mean p(STOP) at the STOP steps of n demonstrations in
     unseen houses under the right goal, and under the wrong ones (far lower if it reads it)."""
-    demos = [demonstrate(CHECK_SEEDS + i) for i in range(n)]
-    demos = attach_features(policy, demos, cfg.delta)
-    stops = np.concatenate([d["actions"] for d in demos]) == STOP
-    stop = torch.as_tensor(stops, device=policy.device)
+    demos = attach_features(policy, [demonstrate(CHECK_SEEDS + i) for i in range(n)], cfg.delta)
+    stop = torch.tensor(np.concatenate([d["actions"] for d in demos]) == STOP, device=policy.device)
     p = []
     for shift in range(len(CATEGORIES)):
         goals = [dict(d, cat=(d["cat"] + shift) % len(CATEGORIES)) for d in demos]
@@ -2325,9 +2349,6 @@ def report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, 
                               seconds=round(time.time() - t0, 1)), metrics)
 
 
-VE_RANGES = ("all", "t<200", "t>=200")  # the steps Tab. Horizon averages the value error over
-
-
 def value_error(G, V):
     """The paper's VE (Tab. Horizon): |G - V| at every step, overall and split at t = 200."""
     err = np.abs(np.concatenate(G) - np.concatenate(V))
@@ -2348,8 +2369,9 @@ class RLMeter:
 
     def __init__(self, cfg):
         self.cfg = cfg
-        self.ve = {k: {b: [0.0, 0] for b in VE_RANGES} for k in KERNELS}  # sums and counts
+        self.ve = {k: {b: np.zeros(2) for b in VE_RANGES} for k in KERNELS}  # sums and counts
         self.corr = {"timestep": [], "distance": []}
+        self.seconds = np.zeros(2)  # in rollouts, in all
 
     def record(self, u, buffer, trajs, trained, stats, seconds, t_rollout):
         """The update's metrics record; trained: the training kernel's (A, G, V) from rl_update."""
@@ -2361,15 +2383,14 @@ class RLMeter:
                 rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, dists=dists)
             for b, e in value_error(*est[1:]).items():
                 ve_by_kernel[k][b] = float(e.mean()) if len(e) else None
-                self.ve[k][b][0] += e.sum()
-                self.ve[k][b][1] += len(e)
+                self.ve[k][b] += e.sum(), len(e)
+        self.seconds += t_rollout, seconds
         G = trained[1]
         corr_t = correlation(G, [np.arange(len(g)) for g in G])
         corr_d = correlation(G, [t["dist"][:-1] for t in trajs])
         self.corr["timestep"].append(corr_t)
         self.corr["distance"].append(corr_d)
-        mine = ve_by_kernel[cfg.kernel]
-        ve = {"ve" + ("" if b == "all" else "_" + b): x for b, x in mine.items()}
+        ve = {("ve" if b == "all" else f"ve_{b}"): x for b, x in ve_by_kernel[cfg.kernel].items()}
         return dict(update=u, episodes=u * ROLLOUT_BATCH,
                     sr=100 * float(np.mean([t["success"] for t in trajs])),
                     ret=float(np.mean([t["rewards"].sum() for t in trajs])),
@@ -2419,13 +2440,14 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
     corr_G = meter.correlations()
     print(f"correlation of the returns G with the steps taken {corr_G['timestep']:.3f}, with the "
           f"goal's distance {corr_G['distance']:.3f}")
+    share = meter.seconds[0] / max(meter.seconds[1], 1e-9)
+    print(f"{meter.seconds[1]:.0f} s in updates, {100 * share:.0f} % of it in rollouts")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
-    sigma = cfg.sigma if cfg.kernel in GAUSSIAN else None
-    return finish("rl", dict(kernel=cfg.kernel, sigma=sigma, reward=cfg.reward, row=label,
-                             before=before, after=after, value_error=by_kernel[cfg.kernel],
-                             value_error_by_kernel=by_kernel, return_correlation=corr_G,
-                             episodes=u * ROLLOUT_BATCH, evals=evals,
-                             seconds=round(time.time() - t0, 1)), metrics)
+    return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if cfg.kernel in GAUSSIAN else None,
+                             reward=cfg.reward, row=label, before=before, after=after,
+                             value_error=by_kernel[cfg.kernel], value_error_by_kernel=by_kernel,
+                             return_correlation=corr_G, episodes=u * ROLLOUT_BATCH, evals=evals,
+                             rollout_share=share, seconds=round(time.time() - t0, 1)), metrics)
 
 
 # ---------------------------------------------------------------- evaluation seeds and the table
@@ -2442,6 +2464,7 @@ TABLE_PAIRS = ((("timestep", "dense"), "SFT"), (("constant", "sparse"), "SFT"),
                (("timestep", "dense"), ("constant", "dense")),
                (("timestep", "dense"), ("trajectory", "dense")),
                (("timestep", "dense"), ("distance", "dense")))
+VE_RANGES = ("all", "t<200", "t>=200")  # the steps Tab. Horizon averages the value error over
 # Options that say how a run runs, not what it trains (sampling is keyed by episode, and the ranks'
 # summed gradients are one process's).
 NOT_TRAINING = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every", "checkpoint",
@@ -2479,12 +2502,10 @@ def recorded_eval(policy, stem, cfg, seeds=None):
     identity = dict(weights=digest(policy.state_dict()), dims=policy.dims,
                     episodes=cfg.eval_episodes, delta=cfg.delta)
     known, oracle = {}, None  # evaluation seed: (summary, per-episode figures)
-    with contextlib.suppress(Exception):  # absent, torn or foreign: rolled out anew
-        with open(path) as f:
-            rec = json.load(f)
+    with contextlib.suppress(Exception), open(path) as f:  # absent, torn, foreign: rolled out anew
+        rec = json.load(f)
+        by_seed = dict(zip(rec["eval_seeds"], zip(rec["seeds"], rec["per_episode"]), strict=True))
         if {k: rec[k] for k in identity} == identity:
-            by_seed = dict(zip(rec["eval_seeds"], zip(rec["seeds"], rec["per_episode"]),
-                               strict=True))
             if all(len(e["success"]) == len(rec["oracle"]) == cfg.eval_episodes
                    for _, e in by_seed.values()):
                 known, oracle = by_seed, rec["oracle"]
@@ -2502,8 +2523,7 @@ def recorded_eval(policy, stem, cfg, seeds=None):
         return dict(identity, checkpoint=stem, eval_seeds=ks, seeds=[known[k][0] for k in ks],
                     mean=mean, std=std, per_episode=[known[k][1] for k in ks], oracle=oracle)
     if missing:
-        every = record(sorted(known))
-        save_atomic(path, lambda f: f.write(json.dumps(every).encode()))
+        save_atomic(path, lambda f: f.write(json.dumps(record(sorted(known))).encode()))
     else:
         print(f"evaluation of {os.path.basename(stem)} read from {path}")
     return record(seeds)
@@ -2543,10 +2563,9 @@ def overwrite_note(path, cfg, stage):
         theirs = torch.load(path, map_location="cpu", weights_only=True)["config"]
         other = [n for n in names if n not in NOT_TRAINING and theirs[n] != getattr(cfg, n)]
         if other:
-            keep = "another --out" + (" holding a copy of sft.pt" if stage == "rl" else "")
-            print(f"note: {path}, trained with other " + ", ".join(
-                f"--{n.replace('_', '-')} {theirs[n]}" for n in other) + f", is overwritten now "
-                f"({keep} keeps both)")
+            flags = ", ".join(f"--{n.replace('_', '-')} {theirs[n]}" for n in other)
+            print(f"note: {path}, trained with other {flags}, is overwritten now (another --out"
+                  + (" holding a copy of sft.pt" if stage == "rl" else "") + " keeps both)")
 
 
 def run_is_complete(path, cfg, start):
@@ -2580,8 +2599,7 @@ def paired_difference(a, b, rng, n=2000):
     def counts(m):  # how often each of m items is drawn in each of n resamples of m
         return np.stack([np.bincount(rng.integers(m, size=m), minlength=m) for _ in range(n)])
     # a resample's mean: every cell weighted by how often its seed, seed and episode were drawn
-    boots = np.einsum("nk,ns,ne,kse->n", counts(K), counts(S), counts(E), d, optimize=True)
-    boots /= K * S * E
+    boots = np.einsum("nk,ns,ne,kse->n", counts(K), counts(S), counts(E), d, optimize=True) / d.size
     lo, hi = np.percentile(boots, [2.5, 97.5])
     return float(d.mean()), float(lo), float(hi)
 
@@ -2591,8 +2609,8 @@ def table_markdown(rows, paired, cfg):
     def md(*cells):
         return "| " + " | ".join(map(str, cells)) + " |"
 
-    def cell(m, s, key):
-        return f"{m[key]:.1f} ± {s[key]:.1f}"
+    def cells(m, s):  # SR and SPL, mean ± standard deviation
+        return [f"{m[k]:.1f} ± {s[k]:.1f}" for k in ("sr", "spl")]
     head = ("row", "runs", "± over", "SR", "SPL", "<50 SR / SPL", "50-200 SR / SPL",
             ">200 SR / SPL", "run min")
     lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}), "
@@ -2601,11 +2619,9 @@ def table_markdown(rows, paired, cfg):
     for label, r in rows.items():
         m, s = r["mean"], r["std"]
         over = "training seeds" if r["runs"] > 1 else "evaluation seeds"
-        bins = [f"{cell(m['bins'][b], s['bins'][b], 'sr')} / "
-                f"{cell(m['bins'][b], s['bins'][b], 'spl')}" for b in BINS]
+        bins = [" / ".join(cells(m["bins"][b], s["bins"][b])) for b in BINS]
         minutes = f"{np.mean(r['seconds']) / 60:.1f}" if r["seconds"] else "-"
-        lines.append(md(label, r["runs"], over, cell(m, s, "sr"), cell(m, s, "spl"), *bins,
-                        minutes))
+        lines.append(md(label, r["runs"], over, *cells(m, s), *bins, minutes))
     head = ("comparison", "paired runs", "SR", "SPL", "SR >200")
     lines += ["", "run min: the wall time of the row's `--stage rl` runs (their two evaluations "
               "included), in minutes.", "",
@@ -2659,9 +2675,8 @@ def table_figures(records, summaries, cfg):
                            value_error=ve, correlation=corr)
 
     def name(row):
-        if row == "SFT":
-            return row
-        return row_label(dataclasses.replace(cfg, kernel=row[0], reward=row[1]))
+        return row if row == "SFT" else row_label(
+            dataclasses.replace(cfg, kernel=row[0], reward=row[1]))
     paired = {}
     for a, b in TABLE_PAIRS:
         ours, theirs = records.get(name(a), []), records.get(name(b), [])
@@ -2673,15 +2688,13 @@ def table_figures(records, summaries, cfg):
         comparison = f"{name(a)} - {name(b)}"
         # seeded by its name: a pair's interval is the same whichever other rows exist
         rng = np.random.default_rng([cfg.seed, zlib.crc32(comparison.encode())])
-        far = np.array(ours[0]["oracle"]) > 200
-        p = dict(runs=n)
+        p = paired[comparison] = dict(runs=n)
         for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
-                                  ("sr>200", "success", far)):
+                                  ("sr>200", "success", np.array(ours[0]["oracle"]) > 200)):
             # (runs, evaluation seeds, episodes) of each row, the episodes pick selects
             x, y = (np.array([[ep[column] for ep in r["per_episode"]] for r in rs[:n]])[..., pick]
                     for rs in (ours, theirs))
             p[key] = [100 * d for d in paired_difference(x, y, rng)] if x.size else None
-        paired[comparison] = p
     return rows, paired
 
 
@@ -2720,11 +2733,9 @@ def stage_table(cfg, device):
         c = dataclasses.replace(cfg, stage="rl", seed=k, kernel=kernel, reward=reward)
         stem = os.path.join(cfg.out, run_name(c))
         print(f"[table] run {i + 1}/{len(runs)}: {row_label(c)}, training seed {k}", flush=True)
-        summary = run_summary(stem)
-        if not (run_is_complete(stem + ".pt", c, start) and summary):
+        if not (run_is_complete(stem + ".pt", c, start) and run_summary(stem)):
             stage_rl(c, device)  # a run without its summary line was cut off in its evaluation
-            summary = run_summary(stem)
-        summaries.setdefault(row_label(c), []).append(summary)
+        summaries.setdefault(row_label(c), []).append(run_summary(stem))
         remake = f"python longnav.py --stage table --out {cfg.out}"
         policy = load_checkpoint(stem + ".pt", device, remake)[0]
         records.setdefault(row_label(c), []).append(recorded_eval(policy, stem, cfg))
@@ -2758,13 +2769,12 @@ def draw_map(house, path, cat, px=20):
         x0, y0 = (r % house.cols) * ROOM_M, (r // house.cols) * ROOM_M
         room = (xs >= x0) & (xs < x0 + ROOM_M) & (ys >= y0) & (ys < y0 + ROOM_M)
         img[room] = 0.45 * np.array(ROOM_TYPES[t][0]) + 120
-    box, radius = house.boxes
-    n_walls = len(house.walls)
-    for (x, y, hx, hy), r, i in zip(box, radius, range(len(box))):
+    cats = [None] * len(house.walls) + [o.cat for o in house.objects]  # None: a wall
+    for (x, y, hx, hy), r, c in zip(*house.boxes, cats):
         d = np.hypot(np.maximum(np.abs(xs - x) - hx, 0), np.maximum(np.abs(ys - y) - hy, 0)) - r
-        if i >= n_walls and house.objects[i - n_walls].cat == cat:
+        if c == cat:
             img[(d <= 0.12) & (d > 0)] = 255                                      # frame targets
-        img[d <= 0] = OBJECTS[house.objects[i - n_walls].cat][0] if i >= n_walls else 30
+        img[d <= 0] = 30 if c is None else OBJECTS[c][0]
     for k, (x, y) in enumerate(path):
         g = 60 + 195 * k / max(len(path) - 1, 1)
         img[np.hypot(xs - x, ys - y) < 0.07] = (g, 30, 255 - g)
@@ -2850,12 +2860,10 @@ def learning_curves(out):
     """curves.png from the run folder's metrics: imitation loss by step; per RL run, rollout SR
     (lines) and held-out SR (squares) by episode; each kernel's value error by update."""
     def read(f):  # the file's records (none if it is absent); a line torn by a kill is skipped
-        recs = []
         path = os.path.join(out, f)
         for line in open(path) if os.path.exists(path) else []:
             with contextlib.suppress(ValueError):
-                recs.append(json.loads(line))
-        return recs
+                yield json.loads(line)
 
     def arr(recs, key):
         return np.array([r[key] for r in recs], float)
@@ -2865,7 +2873,7 @@ def learning_curves(out):
         loss = binned(arr(steps, "step"), arr(steps, "loss"), 50)
         panels.append(plot("imitation loss", [("loss", *loss, False)], "step"))
     for f in sorted(f for f in os.listdir(out) if f.startswith("rl-") and f.endswith(".jsonl")):
-        recs = read(f)
+        recs = list(read(f))
         name = f[3:-6]
         ups = [r for r in recs if "update" in r]
         end = [r for r in recs if r.get("stage") == "rl"]
@@ -2879,9 +2887,8 @@ def learning_curves(out):
             sr.append((name + " held-out", *np.array(held).T, True))
         if not ve or name.startswith("timestep"):  # the default kernel's run, where present
             ve_run = name
-            ve = [(k, *binned(arr(ups, "update"), np.array([r["ve_by_kernel"][k]["all"]
-                                                            for r in ups]), 10), False)
-                  for k in ups[0]["ve_by_kernel"]]
+            ve = [(k, *binned(arr(ups, "update"), [r["ve_by_kernel"][k]["all"] for r in ups], 10),
+                   False) for k in ups[0]["ve_by_kernel"]]
     if sr:
         panels += [plot("rl: success rate %", sr, "episodes"),
                    plot(f"value error, {ve_run} buffers", ve, "update")]
@@ -2896,8 +2903,7 @@ def walk(seed, actions):
     """Replay actions in episode seed: the frames seen before each action, the positions walked."""
     env = NavEnv()
     obs, _ = env.reset(seed)
-    frames = [obs["rgb"]]
-    path = [env.body.pos]
+    frames, path = [obs["rgb"]], [env.body.pos]
     for a in actions:
         obs, *_ = env.step(int(a))
         frames.append(obs["rgb"])
@@ -2926,29 +2932,26 @@ def stage_show(cfg, device):
           f"steps, SPL {d['spl']:.2f}")
     summary = dict(seed=cfg.seed, category=category, success=d["success"],
                    steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
-    maps = [draw_map(h, d["path"], category)]
-    walkers = ["demonstrator"]
+    maps = {"demonstrator": draw_map(h, d["path"], category)}  # who walked: the map of the walk
     views = {"views": d["frames"]}  # the summary's key: the frames seen
     ck = newest_checkpoint(cfg.out)
     if os.path.exists(ck):
         policy = load_checkpoint(ck, device, make_command(ck))[0]
         ep = rollout(policy, [cfg.seed], [(cfg.seed, cfg.seed)], EVAL_STEPS, cfg.delta, rows=1)[0]
         frames, path = walk(cfg.seed, ep["actions"])
-        maps.append(draw_map(h, path, category))
-        walkers.append(os.path.basename(ck))
+        maps[os.path.basename(ck)] = draw_map(h, path, category)
         views["policy_views"] = np.stack(frames)
         print(f"policy {ck}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps, "
               f"SPL {ep['spl']:.2f}")
-        summary.update(policy=ck, policy_success=bool(ep["success"]),
-                       policy_steps=int(ep["steps"]))
-    gap = np.full((maps[0].shape[0], 12, 3), 255, np.uint8)
+        summary.update(policy=ck, policy_success=bool(ep["success"]), policy_steps=int(ep["steps"]))
+    gap = np.full((maps["demonstrator"].shape[0], 12, 3), 255, np.uint8)
     summary["map"] = os.path.join(cfg.out, f"show-{cfg.seed}-map.png")
-    write_png(summary["map"], np.concatenate(sum([[m, gap] for m in maps], [])[:-1], 1))
+    write_png(summary["map"], np.concatenate(sum([[m, gap] for m in maps.values()], [])[:-1], 1))
     for key, frames in views.items():
         summary[key] = os.path.join(cfg.out, f"show-{cfg.seed}-{key.replace('_', '-')}.png")
         write_png(summary[key], tile(frames))
     summary["curves"] = learning_curves(cfg.out)
-    print(f"top-down map ({' | '.join(walkers)}): {summary['map']}")
+    print(f"top-down map ({' | '.join(maps)}): {summary['map']}")
     print("what they saw (16 frames, left to right, top to bottom): "
           + ", ".join(summary[k] for k in views))
     if summary["curves"]:
@@ -2963,32 +2966,33 @@ BENCH_SECONDS, BENCH_TURNS, BENCH_DEMOS = 5.0, (50, 100, 200, 400), 24
 
 
 def stage_bench(cfg, device):
-    """Environment steps per second, per-step policy latency with and without the KV cache,
-    imitation throughput, and what pruning keeps and costs."""
-    # 1. environment steps per second, rendering included, on one core (random moves, no STOP)
-    env = NavEnv()
+    """Environment steps/s (one env, a batch), step latency with and without the KV cache,
+    imitation rate, pruning. (--stage rl reports the share of its updates spent in rollouts.)"""
+    # 1. environment steps per second, rendering included, on one core (random moves, no STOP):
+    # one env, and a rollout's batch stepped together, its frames in one render
     rng = np.random.default_rng(cfg.seed)
     moves = np.array([FORWARD, FORWARD, LEFT, RIGHT])
-    env.reset(TRAIN_SEEDS)
-    n, t0 = 0, time.time()
-    while time.time() - t0 < BENCH_SECONDS:
-        _, _, term, trunc, _ = env.step(int(moves[rng.integers(4)]))
-        n += 1
-        if term or trunc:
-            env.reset(TRAIN_SEEDS + n)
-    sps = n / (time.time() - t0)
-    print(f"environment: {sps:.0f} steps/s (render + physics + geodesic, one core, "
-          f"{IMG_H}x{IMG_W})")
+    sps = {}
+    for rows in (1, ROLLOUT_BATCH):
+        envs = [NavEnv() for _ in range(rows)]
+        n, t0 = 0, time.time()
+        while time.time() - t0 < BENCH_SECONDS:
+            for i, env in enumerate(envs):
+                if env.done:  # a new house every EVAL_STEPS
+                    env.reset(TRAIN_SEEDS + n + i)
+                env.move(int(moves[rng.integers(4)]))
+            look(envs)
+            n += rows
+        sps[str(rows)] = n / (time.time() - t0)
+    print(f"environment: {sps['1']:.0f} steps/s one env, {sps[str(ROLLOUT_BATCH)]:.0f} a batch of "
+          f"{ROLLOUT_BATCH} (render + physics + geodesic, one core, {IMG_H}x{IMG_W})")
     # 2. per-step policy latency with and without the KV cache, batch 1, real frames
     ck = os.path.join(cfg.out, "sft.pt")
     trained = os.path.exists(ck)
-    if trained:
-        policy = load_checkpoint(ck, device, make_command(ck))[0]
-    else:
-        policy = Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)
+    policy = (load_checkpoint(ck, device, make_command(ck))[0] if trained
+              else Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device))
     policy.eval()
-    turns = BENCH_TURNS
-    T = turns[-1] + 1
+    T = BENCH_TURNS[-1] + 1
     frames = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=T)])[0])
 
     # timed by hand, not torch.utils.benchmark: a cached step's latency depends on the steps
@@ -2998,8 +3002,7 @@ def stage_bench(cfg, device):
         ms = np.zeros((repeats, T))
         goal = torch.zeros(1, dtype=torch.long, device=device)
         for r in range(repeats):
-            cache = policy.new_cache(1, T)
-            pruner = Pruner(1, delta, T, policy.P, device)
+            cache, pruner = policy.new_cache(1, T), Pruner(1, delta, T, policy.P, device)
             for t in range(T):
                 s = time.perf_counter()
                 x = policy.encode(frames[t:t + 1])
@@ -3007,20 +3010,20 @@ def stage_bench(cfg, device):
                 prev = torch.tensor([FORWARD if t else START], device=device)
                 policy.step(cache, x, prev, torch.tensor([t], device=device), keep, goal, live)
                 ms[r, t] = 1e3 * (time.perf_counter() - s)
-        return {str(k): float(np.median(ms[:, max(k - 9, 0):k + 1])) for k in turns}
+        return {str(k): float(np.median(ms[:, max(k - 9, 0):k + 1])) for k in BENCH_TURNS}
     kv = cached_ms(cfg.delta)
     nocache = {}
     with torch.no_grad():
-        for k in turns:  # re-encode the whole history each step: what the cache saves
+        for k in BENCH_TURNS:  # re-encode the whole history each step: what the cache saves
             s = time.perf_counter()
             for _ in range(3):
                 x = policy.encode(frames[:k + 1]).cpu().numpy()
                 keep = prune_masks([x], cfg.delta)[0]
                 policy([dict(feats=x, actions=np.ones(k + 1, int), keep=keep, cat=0)])
             nocache[str(k)] = 1e3 * (time.perf_counter() - s) / 3
-    print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in turns))
-    print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in turns))
-    print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in turns))
+    print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in BENCH_TURNS))
+    print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in BENCH_TURNS))
+    print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in BENCH_TURNS))
     # 3. imitation steps per second, on batches drawn as training draws them
     demos = [demonstrate(TRAIN_SEEDS + k) for k in range(BENCH_DEMOS)]
     demos = attach_features(policy, demos, cfg.delta)
@@ -3033,27 +3036,24 @@ def stage_bench(cfg, device):
     feats = [d["feats"] for d in demos[:10]]
     pruning = []
     for delta in sorted({1.0, 0.998, cfg.delta, 0.99, 0.98, 0.95}, reverse=True):
-        masks = prune_masks(feats, delta)
-        kept = float(np.mean(np.concatenate([m[1:].ravel() for m in masks])))
+        kept = float(np.mean(np.concatenate([m[1:].ravel() for m in prune_masks(feats, delta)])))
         c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
         sr = evaluate(policy, c, f"delta {delta}")["sr"] if trained else None
-        step_ms = cached_ms(delta)[str(turns[-1])]
+        step_ms = cached_ms(delta)[str(BENCH_TURNS[-1])]
         pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=step_ms, sr=sr))
-    no_sr = "" if trained else ": no SFT checkpoint, SR not measured"
     print(f"pruning (tokens kept on {len(feats)} demonstrations; SR on {n_eval} held-out episodes"
-          f"{no_sr}):")
+          + ("" if trained else ": no SFT checkpoint, SR not measured") + "):")
     for p in pruning:
         sr = p["sr"] if p["sr"] is None else round(p["sr"], 1)
         print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  "
-              f"{p['step_ms']:6.2f} ms/step at {turns[-1]} turns  SR {sr}")
-    return finish("bench", dict(env_steps_per_s=round(sps), kv_step_ms=kv, nocache_step_ms=nocache,
+              f"{p['step_ms']:6.2f} ms/step at {BENCH_TURNS[-1]} turns  SR {sr}")
+    return finish("bench", dict(env_steps_per_s=sps, kv_step_ms=kv, nocache_step_ms=nocache,
                                 imitation=il, pruning=pruning, device=str(device),
                                 threads=torch.get_num_threads()))
 
 
 def imitation_rate(policy, demos, cfg, seconds):
-    """Imitation steps per second of a copy of policy on batches drawn as training draws them, and
-    the valid tokens a step."""
+    """Steps/s and tokens/step of imitation on a copy of policy, batches drawn as training draws."""
     policy = copy.deepcopy(policy)
     opt = torch.optim.AdamW(policy.trainable(), lr=1e-4)
     lengths = [len(d["actions"]) for d in demos]

@@ -1039,6 +1039,11 @@ def test_tiny_rl_run(sft_run, rl_run, monkeypatch):
         )
     )
     assert all(-1 <= x["corr_t"] <= 1 and -1 <= x["corr_d"] <= 1 for x in ups)
+    # the run's share of time in rollouts: its updates' shares, weighted by their seconds
+    seconds = np.array([x["seconds"] for x in ups])
+    share = np.array([x["rollout_share"] for x in ups]) @ seconds / seconds.sum()
+    assert 0 < summary["rollout_share"] < 1
+    assert summary["rollout_share"] == pytest.approx(share, abs=0.01)
     # the vision encoder stays frozen: bit-identical in the pretraining cache, after SFT and RL
     [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
     pretrained = _encoder_weights(os.path.join(out, cache), prefix="")
@@ -1199,6 +1204,12 @@ def body_in(house, x, y, heading=0):
     return b
 
 
+def view(body, house):
+    """One frame, its seen list and its columns: render's batch of one."""
+    img, seen, cols = L.render([house], [body.pose])
+    return img[0], seen[0], cols[0]
+
+
 # ------------------------------------------------------------ physics
 def test_same_seed_same_house_frames_rewards_and_demo():
     runs = []
@@ -1278,14 +1289,14 @@ def test_forward_slides_along_a_wall_hit_obliquely():
 def test_turns_are_exactly_thirty_degrees():
     house = hall([L.Obj("sofa", 6.0, 3.5, 0.7, 0.3)])
     b = body_in(house, 5.0, 2.0, heading=0)
-    first, *_ = L.render(b, house)
+    first, *_ = view(b, house)
     b.act(L.LEFT)
     assert b.heading * L.TURN_DEG == 30
     b.act(L.RIGHT), b.act(L.RIGHT)
     assert b.heading * L.TURN_DEG % 360 == 330
     for _ in range(13):
         b.act(L.LEFT)
-    again, *_ = L.render(b, house)                    # a full turn: the very same picture
+    again, *_ = view(b, house)                        # a full turn: the very same picture
     assert b.heading == 0 and np.array_equal(first, again)
     assert b.pos == (5.0, 2.0)
 
@@ -1360,7 +1371,7 @@ def _direction(rgb):
 
 def test_camera_shows_the_object_in_front_and_the_wall_above_it():
     house = hall([L.Obj("sofa", 11.6, 2.0, 0.3, 0.7)])             # against the east wall
-    img, seen, cols = L.render(body_in(house, 9.5, 2.0, heading=0), house)
+    img, seen, cols = view(body_in(house, 9.5, 2.0, heading=0), house)
     centre = img[:, L.IMG_W // 2 - 2:L.IMG_W // 2 + 2].astype(float)
     f, z_obj, z_wall = L.FOCAL, 11.3 - 9.5, 11.9 - 9.5
     obj_top = L.IMG_H / 2 - f * (0.9 - L.CAM_H) / z_obj            # pinhole: sofa 0.9 m high
@@ -1414,25 +1425,108 @@ def pymunk_columns(body, house):
     return out
 
 
-def test_camera_sees_what_pymunk_segment_queries_see():
-    """render casts all rays at once in numpy; pymunk's own queries, one per column, must agree on
-    what every column hits and how far, in 40 houses from random free poses and headings."""
-    rng, cols, ref = np.random.default_rng(0), [], []
-    for s in range(40):
-        house = L.make_house(np.random.default_rng(L.TRAIN_SEEDS + s))  # the house alone
+def random_views(houses, k, rng):
+    """k bodies at random free poses and headings in each house, shuffled: (house, body) pairs."""
+    views = []
+    for house in houses:
         free = np.argwhere(L.Grid(house).free)
-        for iy, ix in free[rng.integers(len(free), size=20)]:
-            b = body_in(
-                house,
-                (ix + rng.uniform(0.25, 0.75)) * L.CELL,
-                (iy + rng.uniform(0.25, 0.75)) * L.CELL,
-                int(rng.integers(12)),
-            )
-            cols.append(L.render(b, house)[2])
-            ref.append(pymunk_columns(b, house))
-    cols, ref = np.array(cols), np.array(ref)
+        for iy, ix in free[rng.integers(len(free), size=k)]:
+            x, y = (ix + rng.uniform(0.25, 0.75)) * L.CELL, (iy + rng.uniform(0.25, 0.75)) * L.CELL
+            views.append((house, body_in(house, x, y, int(rng.integers(12)))))
+    return [views[i] for i in rng.permutation(len(views))]
+
+
+def render_batches(views, size):
+    """render over views (house, body) in batches of `size`, several houses in each."""
+    out = []
+    for s in range(0, len(views), size):
+        batch = views[s:s + size]
+        out += zip(*L.render([h for h, _ in batch], [b.pose for _, b in batch]))
+    return out
+
+
+def test_camera_sees_what_pymunk_segment_queries_see():
+    """render casts every ray of a batch of views at once in numpy; pymunk's own queries, one per
+    column, must agree on what every column hits and how far: in 40 houses, 20 random free poses
+    and headings each, rendered 16 at a time in a shuffled order (so a batch mixes houses)."""
+    houses = [L.make_house(np.random.default_rng(L.TRAIN_SEEDS + s)) for s in range(40)]
+    views = random_views(houses, 20, np.random.default_rng(0))
+    cols = np.array([c for _, _, c in render_batches(views, 16)])
+    ref = np.array([pymunk_columns(b, h) for h, b in views])
     np.testing.assert_array_equal(cols[..., :2], ref[..., :2])
     np.testing.assert_allclose(cols[..., 2:], ref[..., 2:], atol=1e-6)
+
+
+def frame_by_hand(body, house):
+    """One frame as one view's own numpy arithmetic, a column's nearest solid by argmin over that
+    view's candidates alone (the camera as it was written before it was batched): the frame, the
+    seen list and the columns, which the batched render must reproduce bit for bit."""
+    x, y = body.pos
+    lo, hi, corners, ends, jamb_of, paint = house.rays
+    n = len(house.walls)
+    d, inv, edges = L._RAYS[body.heading], L._INV[body.heading], L._EDGES[body.heading]
+    cx, cy = corners[0] - x, corners[1] - y
+    outside = [(cx * e[0] + cy * e[1] > 0).all(0) for e in edges]
+    near = np.nonzero(~(outside[0] | outside[1]))[0]
+    walls, objs = near[near < n], near[near >= n]
+    ax, bx = (lo[0, near] - x) * inv[:, :1], (hi[0, near] - x) * inv[:, :1]
+    ay, by = (lo[1, near] - y) * inv[:, 1:], (hi[1, near] - y) * inv[:, 1:]
+    t_in = np.maximum(np.minimum(ax, bx), np.minimum(ay, by))
+    t_out = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
+    t = np.where((t_out >= t_in) & (t_out > 0), np.maximum(t_in, 0), np.inf)
+    ex, ey = ends[0] - x, ends[1] - y
+    jambs = np.nonzero(np.all([ex * e[0] + ey * e[1] < L.WALL_R for e in edges], 0))[0]
+    ex, ey = ex[jambs], ey[jambs]
+    b = d[:, :1] * ex + d[:, 1:] * ey
+    q = b * b - (ex * ex + ey * ey - L.WALL_R ** 2)
+    disc = np.where((q >= 0) & (b >= 0), b - np.sqrt(np.abs(q)), np.inf)
+    wall_t = np.concatenate([t[:, :len(walls)], disc], 1)
+    obj_t = np.concatenate([t[:, len(walls):], np.full((L.IMG_W, 1), np.inf)], 1)
+    wi, oi = wall_t.argmin(1), obj_t.argmin(1)
+    cols = np.arange(L.IMG_W)
+    wall_d, obj_d = wall_t[cols, wi], obj_t[cols, oi]
+    wi = np.concatenate([walls, jamb_of[jambs]])[wi]
+    oi = np.append(objs, len(paint) - 1)[oi] - n
+    obj_c = np.where(obj_d < wall_d, paint[n + oi], -1)
+    c = np.nonzero(obj_c >= 0)[0]
+    idx = oi[c].tolist()
+    seen = list(zip([house.objects[i].cat for i in idx], (x + obj_d[c] * d[c, 0]).tolist(),
+                    (y + obj_d[c] * d[c, 1]).tolist(), idx))
+    wall_z = np.maximum(wall_d * np.cos(L.COL_ANGLES), 1e-3)
+    obj_z = np.where(obj_c >= 0, obj_d, np.inf) * np.cos(L.COL_ANGLES)
+    wall_c = paint[wi]
+    rows = np.arange(L.IMG_H)[:, None] + 0.5
+    img = np.where(rows < L.IMG_H / 2, L.CEILING, L.FLOOR)[:, None, :].repeat(L.IMG_W, 1)
+    img = img.astype(np.uint8)
+    for z, h, k in ((wall_z, L.WALL_H, wall_c), (obj_z, L.HEIGHTS[obj_c], obj_c)):
+        top = L.IMG_H / 2 - L.FOCAL * (h - L.CAM_H) / z
+        bot = L.IMG_H / 2 + L.FOCAL * L.CAM_H / z
+        colour = (L.PALETTE[k, :3] * (1 / (1 + 0.12 * z))[:, None]).astype(np.uint8)
+        img = np.where(((rows >= top) & (rows < bot))[..., None], colour, img)
+    n_walls = 2 * len(L.ROOM_TYPES)
+    labels = np.stack([np.where(obj_c >= 0, obj_c - n_walls, -1), wall_c // 2, obj_z, wall_z], 1)
+    return img, seen, labels
+
+
+@pytest.mark.parametrize("size", [1, 5, 16])
+def test_a_batch_renders_each_view_as_one_view_by_hand_bit_for_bit(size):
+    """The batched render, on 272 random views in 31 houses rendered `size` at a time with houses
+    mixed, gives each view the very bytes, seen list and columns of frame_by_hand: batching and
+    its bookkeeping (the views' candidates in one list, the segmented min, ties to the first
+    candidate as argmin breaks them) change no number."""
+    houses = [L.make_house(np.random.default_rng(L.TRAIN_SEEDS + 100 + s)) for s in range(30)]
+    # and ties: every wall twice, of two rooms' colours, and two objects in one place; each
+    # view's argmin shows the first of a pair, so must the batch
+    twice = tuple(box_walls(0, 0, 12, 4, 0)) + tuple(box_walls(0, 0, 12, 4, 1))
+    ties = L.House(1, 3, ("living_room", "bedroom", "office"), (), twice,
+                   (L.Obj("sofa", 6.0, 3.0, 0.7, 0.3), L.Obj("bed", 6.0, 3.0, 0.7, 0.3)))
+    views = random_views(houses + [ties] * 4, 8, np.random.default_rng(size))
+    for (house, body), (img, seen, cols) in zip(views, render_batches(views, size)):
+        ref_img, ref_seen, ref_cols = frame_by_hand(body, house)
+        assert img.dtype == np.uint8 and img.shape == (L.IMG_H, L.IMG_W, 3)
+        np.testing.assert_array_equal(img, ref_img)
+        assert seen == ref_seen
+        np.testing.assert_array_equal(cols, ref_cols)
 
 
 @pytest.mark.parametrize("strips", [4, 8])
@@ -1473,7 +1567,7 @@ def test_camera_wall_colour_and_slice_height_shrink_with_distance():
     house = hall()
     heights, brightness = [], []
     for z in (4.0, 6.0, 8.0):
-        img, seen, _ = L.render(body_in(house, 11.9 - z, 2.0, heading=0), house)
+        img, seen, _ = view(body_in(house, 11.9 - z, 2.0, heading=0), house)
         col = img[:, L.IMG_W // 2].astype(float)
         wall = np.array(
             [_direction(px) @ _direction(L.ROOM_TYPES["living_room"][0]) > 0.999 for px in col]
@@ -2226,8 +2320,9 @@ def test_bench_runs_at_a_tiny_size(sft_run, tmp_path, monkeypatch):
     monkeypatch.setattr(L, "EVAL_STEPS", 40)
     b = L.main(["--stage", "bench", "--out", str(tmp_path), "--eval-episodes", "1",
                 "--device", "cpu"])
-    assert b["env_steps_per_s"] > 0 and set(b["kv_step_ms"]) == set(b["nocache_step_ms"]) == {
-        "5", "10"}
+    assert set(b["env_steps_per_s"]) == {"1", str(L.ROLLOUT_BATCH)}
+    assert min(b["env_steps_per_s"].values()) > 0
+    assert set(b["kv_step_ms"]) == set(b["nocache_step_ms"]) == {"5", "10"}
     il = b["imitation"]
     assert il["steps_per_s"] > 0 and il["tokens_per_step"] > 0
     kept = {p["delta"]: p["kept_fraction"] for p in b["pruning"]}
