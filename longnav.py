@@ -1592,15 +1592,14 @@ def render(houses, poses):
     wall_z = np.maximum(wall_d * _COS, 1e-3)                                  # perpendicular depth
     obj_z = np.where(obj_c >= 0, obj_d, np.inf) * _COS
     # then each column's wall, then its object's slice; a pixel is one 4-byte word (r, g, b, 0)
-    # viewed in place as uint32 and back, so byte order never matters
-    img = _BACKGROUND
+    img = _BACKGROUND  # viewed in place as uint32 and back, so byte order never matters
     for z, h, c in ((wall_z, WALL_H, wall_c), (obj_z, HEIGHTS[obj_c], obj_c)):
         top = IMG_H / 2 - FOCAL * (h - CAM_H) / z
         bot = IMG_H / 2 + FOCAL * CAM_H / z
         colour = (PALETTE[c] * shade(z)[..., None]).astype(np.uint8).view(np.uint32)[..., 0]
         img = np.where((_ROWS >= top[:, None]) & (_ROWS < bot[:, None]), colour[:, None], img)
-    n_walls = 2 * len(ROOM_TYPES)
-    labels = np.stack([np.where(obj_c >= 0, obj_c - n_walls, -1), wall_c // 2, obj_z, wall_z], -1)
+    obj_c = np.where(obj_c >= 0, obj_c - 2 * len(ROOM_TYPES), -1)  # from paint rows to OBJECTS
+    labels = np.stack([obj_c, wall_c // 2, obj_z, wall_z], -1)
     img = img.view(np.uint8).reshape(B, IMG_H, IMG_W, 4)
     return np.stack([img[..., k] for k in range(3)], -1), seen, labels  # faster than [..., :3]
 
@@ -2966,8 +2965,7 @@ BENCH_SECONDS, BENCH_TURNS, BENCH_DEMOS = 5.0, (50, 100, 200, 400), 24
 
 
 def stage_bench(cfg, device):
-    """Environment steps/s (one env, a batch), step latency with and without the KV cache,
-    imitation rate, pruning. (--stage rl reports the share of its updates spent in rollouts.)"""
+    """Env steps/s (one env, a batch), step latency with and without a KV cache, IL rate, pruning"""
     # 1. environment steps per second, rendering included, on one core (random moves, no STOP):
     # one env, and a rollout's batch stepped together, its frames in one render
     rng = np.random.default_rng(cfg.seed)
@@ -2975,11 +2973,13 @@ def stage_bench(cfg, device):
     sps = {}
     for rows in (1, ROLLOUT_BATCH):
         envs = [NavEnv() for _ in range(rows)]
+        for i, env in enumerate(envs):  # the houses built before the clock starts
+            env.reset(TRAIN_SEEDS + i)
         n, t0 = 0, time.time()
         while time.time() - t0 < BENCH_SECONDS:
             for i, env in enumerate(envs):
                 if env.done:  # a new house every EVAL_STEPS
-                    env.reset(TRAIN_SEEDS + n + i)
+                    env.reset(TRAIN_SEEDS + rows + n + i)
                 env.move(int(moves[rng.integers(4)]))
             look(envs)
             n += rows
