@@ -1204,9 +1204,9 @@ def body_in(house, x, y, heading=0):
     return b
 
 
-def view(body, house):
-    """One frame, its seen list and its columns: render's batch of one."""
-    img, seen, cols = L.render([house], [body.pose])
+def view(body):
+    """One frame, its seen list and its columns: render's batch of one, of the body's house."""
+    img, seen, cols = L.render([body.house], [body.pose])
     return img[0], seen[0], cols[0]
 
 
@@ -1289,14 +1289,14 @@ def test_forward_slides_along_a_wall_hit_obliquely():
 def test_turns_are_exactly_thirty_degrees():
     house = hall([L.Obj("sofa", 6.0, 3.5, 0.7, 0.3)])
     b = body_in(house, 5.0, 2.0, heading=0)
-    first, *_ = view(b, house)
+    first, *_ = view(b)
     b.act(L.LEFT)
     assert b.heading * L.TURN_DEG == 30
     b.act(L.RIGHT), b.act(L.RIGHT)
     assert b.heading * L.TURN_DEG % 360 == 330
     for _ in range(13):
         b.act(L.LEFT)
-    again, *_ = view(b, house)                        # a full turn: the very same picture
+    again, *_ = view(b)                                # a full turn: the very same picture
     assert b.heading == 0 and np.array_equal(first, again)
     assert b.pos == (5.0, 2.0)
 
@@ -1371,7 +1371,7 @@ def _direction(rgb):
 
 def test_camera_shows_the_object_in_front_and_the_wall_above_it():
     house = hall([L.Obj("sofa", 11.6, 2.0, 0.3, 0.7)])             # against the east wall
-    img, seen, cols = view(body_in(house, 9.5, 2.0, heading=0), house)
+    img, seen, cols = view(body_in(house, 9.5, 2.0, heading=0))
     centre = img[:, L.IMG_W // 2 - 2:L.IMG_W // 2 + 2].astype(float)
     f, z_obj, z_wall = L.FOCAL, 11.3 - 9.5, 11.9 - 9.5
     obj_top = L.IMG_H / 2 - f * (0.9 - L.CAM_H) / z_obj            # pinhole: sofa 0.9 m high
@@ -1425,7 +1425,7 @@ def pymunk_columns(body, house):
     return out
 
 
-def random_views(houses, k, rng):
+def random_bodies(houses, k, rng):
     """k bodies at random free poses and headings in each house, shuffled: (house, body) pairs."""
     views = []
     for house in houses:
@@ -1450,7 +1450,7 @@ def test_camera_sees_what_pymunk_segment_queries_see():
     column, must agree on what every column hits and how far: in 40 houses, 20 random free poses
     and headings each, rendered 16 at a time in a shuffled order (so a batch mixes houses)."""
     houses = [L.make_house(np.random.default_rng(L.TRAIN_SEEDS + s)) for s in range(40)]
-    views = random_views(houses, 20, np.random.default_rng(0))
+    views = random_bodies(houses, 20, np.random.default_rng(0))
     cols = np.array([c for _, _, c in render_batches(views, 16)])
     ref = np.array([pymunk_columns(b, h) for h, b in views])
     np.testing.assert_array_equal(cols[..., :2], ref[..., :2])
@@ -1520,7 +1520,7 @@ def test_a_batch_renders_each_view_as_one_view_by_hand_bit_for_bit(size):
     twice = tuple(box_walls(0, 0, 12, 4, 0)) + tuple(box_walls(0, 0, 12, 4, 1))
     ties = L.House(1, 3, ("living_room", "bedroom", "office"), (), twice,
                    (L.Obj("sofa", 6.0, 3.0, 0.7, 0.3), L.Obj("bed", 6.0, 3.0, 0.7, 0.3)))
-    views = random_views(houses + [ties] * 4, 8, np.random.default_rng(size))
+    views = random_bodies(houses + [ties] * 4, 8, np.random.default_rng(size))
     for (house, body), (img, seen, cols) in zip(views, render_batches(views, size)):
         ref_img, ref_seen, ref_cols = frame_by_hand(body, house)
         assert img.dtype == np.uint8 and img.shape == (L.IMG_H, L.IMG_W, 3)
@@ -1567,7 +1567,7 @@ def test_camera_wall_colour_and_slice_height_shrink_with_distance():
     house = hall()
     heights, brightness = [], []
     for z in (4.0, 6.0, 8.0):
-        img, seen, _ = view(body_in(house, 11.9 - z, 2.0, heading=0), house)
+        img, seen, _ = view(body_in(house, 11.9 - z, 2.0, heading=0))
         col = img[:, L.IMG_W // 2].astype(float)
         wall = np.array(
             [_direction(px) @ _direction(L.ROOM_TYPES["living_room"][0]) > 0.999 for px in col]
