@@ -73,13 +73,19 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 # ============================================================================ config
-STAGES = ("show", "bench", "sft", "rl", "eval", "table")
+STAGES = ("show", "bench", "sft", "rl", "eval", "table", "kernels")
 KERNELS = ("constant", "trajectory", "timestep", "distance")
 GAUSSIAN = ("timestep", "distance")  # the kernels --sigma shapes (Eq. 9)
 
 
-def _opt(default, help, choices=None, lo=None, hi=None):
-    return field(default=default, metadata=dict(help=help, choices=choices, lo=lo, hi=hi))
+def _opt(default, help, choices=None, lo=None, hi=None, parse=None):
+    return field(default=default, metadata=dict(help=help, choices=choices, lo=lo, hi=hi,
+                                                parse=parse or type(default)))
+
+
+def bandwidth(text):
+    """--sigma's value: a number of steps, or auto (chosen on the buffer at each update)."""
+    return text if text == "auto" else float(text)
 
 
 @dataclass
@@ -113,8 +119,11 @@ class Config:
                                    "rollouts of the same house), timestep (steps taken) or "
                                    "distance (steps still to walk: the goal's geodesic distance "
                                    "/ 0.25 m)", KERNELS)
-    sigma: float = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. 9)",
-                        lo=1e-3, hi=1e6)
+    sigma: float | str = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. "
+                                    "9), or auto: at each update the one of 1, 3, 10, 30, 100, "
+                                    "300, inf whose leave-one-out baseline errs least on the "
+                                    "buffer; kernels: the distance baseline's", lo=1e-3, hi=1e6,
+                              parse=bandwidth)
     gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
     group_size: int = _opt(4, "rollouts of each training house, every row (the trajectory "
                               "kernel's group); it divides an update's 16", (1, 2, 4, 8, 16))
@@ -125,10 +134,13 @@ class Config:
     eval_every: int = _opt(0, "RL updates between held-out evaluations (0: only before and after)",
                            lo=0)
     eval_seeds: int = _opt(3, "eval, table: evaluation sampling seeds 0..N-1 per checkpoint", lo=1)
+    eval_set: str = _opt("standard", "eval: held-out episodes 0..N-1 (standard) or the first N "
+                                     "held-out episodes beyond 200 steps from seed 100,000 (long; "
+                                     "the table scores both)", ("standard", "long"))
     train_seeds: int = _opt(3, "table: RL runs per row, training seeds 0..K-1, one SFT start",
                             lo=1)
     checkpoint: str = _opt("", "eval: the checkpoint (default: the newest RL one in --out, else "
-                               "sft.pt)")
+                               "sft.pt); kernels: its rollouts (default: sft.pt)")
     ranks: int = _opt(0, "processes for sft, rl, eval and table (torch.distributed data "
                          "parallel): 0 = one per core, at most 4 (one per GPU on CUDA); 1 = a "
                          "single process", lo=0, hi=4)
@@ -767,6 +779,32 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     return whiten(A), G, V
 
 
+# How well a baseline predicts the returns, and the bandwidth chosen by it. The paper tunes sigma
+# and gamma by "value-error analysis on an offline rollout dataset" (Sec. V, Fig. 5) and says it
+# "can be extended to automated bandwidth tuning using an online rollout buffer": --sigma auto.
+SIGMA_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, math.inf)
+
+
+def r_squared(G, V):
+    """The share of the returns' variance the baseline predicts: 1 - mean (G - V)^2 / Var(G)."""
+    g, v = np.concatenate(G), np.concatenate(V)
+    return float(1 - np.mean((g - v) ** 2) / g.var()) if g.var() > 0 else 0.0
+
+
+def auto_sigma(rewards, groups, kernel, gamma, dists=None):
+    """The grid's sigma whose leave-one-out baseline (Eq. 4) over the whole buffer has the least
+    squared error (the first of equals). V_t^i leaves trajectory i out, so its error is a held-out
+    one: cross-validation on the buffer, at no extra rollout. Sigma = inf is the constant kernel.
+    Squared, not the paper's |G - V|: R^2's error. The buffer holds the last updates' policies,
+    and the house's other rollouts stay in: held out per trajectory, not per house."""
+    G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (3)
+
+    def error(sigma):
+        V = baseline(G, *kernel_features(kernel, sigma, [len(g) for g in G], groups, dists), len(G))
+        return np.mean((np.concatenate(G) - np.concatenate(V)) ** 2)
+    return min(SIGMA_GRID, key=error)
+
+
 # The special cases the tests prove: REINFORCE++ is hapo_advantages with the constant kernel and
 # no leave-one-out; GRPO scores each trajectory once (baseline(outcome=True)) with the trajectory
 # kernel, no leave-one-out, and standardises per group (group_standardise); RLOO is the same with
@@ -1049,7 +1087,7 @@ def training_episodes(rng, group_size):
 def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
     """One HAPO update: ROLLOUT_BATCH new trajectories into the buffer, their advantages against
     the whole buffer (Eq. 3, 4, 9, 11), a PPO pass over them (Eq. 11). Returns the trajectories,
-    their estimate (A, G, V), the PPO statistics and the rollout's seconds."""
+    their estimate (A, G, V), the PPO statistics, the rollout's seconds and the sigma used."""
     t0 = time.time()
     seeds = training_episodes(rng, cfg.group_size)
     mine = my_share(list(range(ROLLOUT_BATCH)))      # this rank's rollouts; then every rank has all
@@ -1069,12 +1107,15 @@ def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
     # returns take the run's gamma (the paper's 0.95; REINFORCE++'s libraries default to 1), and
     # its objective is every row's: the KL in the loss (not in the reward), dual clip, ClipCov
     loo = not (cfg.kernel == "constant" and cfg.reward == "sparse")
-    est = hapo_advantages(rewards, groups, len(trajs), cfg.kernel, cfg.sigma, cfg.gamma, loo, dists)
+    sigma = cfg.sigma
+    if sigma == "auto":  # chosen on the buffer the advantages regress over (auto_sigma)
+        sigma = auto_sigma(rewards, groups, cfg.kernel, cfg.gamma, dists)
+    est = hapo_advantages(rewards, groups, len(trajs), cfg.kernel, sigma, cfg.gamma, loo, dists)
     A = est[0]  # est = (whitened A, G, V) of the new trajectories
     stats = []
     for _ in range(cfg.ppo_epochs):
         stats += ppo_update(policy, ref, opt, trajs, A, rng.permutation(len(trajs)), gen)
-    return trajs, est, stats, seconds
+    return trajs, est, stats, seconds, sigma
 
 
 def stage_rl(cfg, device):
@@ -1105,9 +1146,10 @@ def stage_rl(cfg, device):
     try:
         for u in range(1, updates + 1):
             t_u = time.time()
-            trajs, est, stats, t_rollout = rl_update(policy, ref, opt, cfg, buffer, u, rng, gen)
+            trajs, est, stats, t_rollout, sigma = rl_update(policy, ref, opt, cfg, buffer, u, rng,
+                                                            gen)
             done = u
-            rec = meter.record(u, buffer, trajs, est, stats, time.time() - t_u, t_rollout)
+            rec = meter.record(u, buffer, trajs, est, stats, time.time() - t_u, t_rollout, sigma)
             log_metrics(metrics, rec)
             progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"],
                             ent=rec["entropy"])
@@ -1902,8 +1944,7 @@ def my_share(items, sizes=None):
     """This rank's share of a list: contiguous, in rank order; given sizes, balanced greedily."""
     if sizes is None:
         return items[len(items) * rank() // n_ranks():len(items) * (rank() + 1) // n_ranks()]
-    load = [0] * n_ranks()
-    mine = []
+    load, mine = [0] * n_ranks(), []
     for i in sorted(range(len(items)), key=lambda i: -sizes[i]):
         r = int(np.argmin(load))
         load[r] += sizes[i]
@@ -1946,11 +1987,10 @@ def sync_grads(module):
 
 
 def broadcast_weights(module):
-    if n_ranks() == 1:
-        return
-    flat = nn.utils.parameters_to_vector(module.parameters())
-    tdist.broadcast(flat, 0)
-    nn.utils.vector_to_parameters(flat, module.parameters())
+    if n_ranks() > 1:
+        flat = nn.utils.parameters_to_vector(module.parameters())
+        tdist.broadcast(flat, 0)
+        nn.utils.vector_to_parameters(flat, module.parameters())
 
 
 def apply_grads(policy, opt, loss):
@@ -1967,8 +2007,7 @@ def apply_grads(policy, opt, loss):
 
 def shared(fn, items, label, unit, everywhere=True, **show):
     """[fn(x) for x in items], each rank doing its share; progress lines show show's metrics."""
-    mine = my_share(items)
-    out = []
+    mine, out = my_share(items), []
     progress = Progress(len(mine), label, unit, per_rank=True)
     for x in mine:
         out.append(fn(x))
@@ -2194,13 +2233,12 @@ def save_encoder(path, encoder, report):
 
 def save_atomic(path, write):
     """Rank 0 writes through a temporary file and renames it: a killed run leaves no torn file."""
-    if rank():
-        return
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
+    if rank() == 0:
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        tmp = f"{path}.tmp{os.getpid()}"
+        with open(tmp, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
 
 
 def digest(state):
@@ -2283,10 +2321,9 @@ class Progress:
 
 
 def log_metrics(path, record, mode="a"):
-    if rank():
-        return
-    with open(path, mode) as f:
-        f.write(json.dumps(record) + "\n" if record else "")
+    if rank() == 0:
+        with open(path, mode) as f:
+            f.write(json.dumps(record) + "\n" if record else "")
 
 
 def finish(stage, summary, metrics_path=None):
@@ -2300,12 +2337,13 @@ def finish(stage, summary, metrics_path=None):
     return summary
 
 
-def table(rows):
+def table(rows, cfg):
     """Print rows of (name, summary) in the shape of the paper's multi-turn table."""
     n = rows[0][1]
-    print(f"\nHeld-out houses (seeds {EVAL_SEEDS}..{EVAL_SEEDS + n['episodes'] - 1}), "
-          "SR / SPL in %:")
-    print(f"{'':<22}{'Overall':>14}{'<50':>14}{'50-200':>14}{'>200':>14}")
+    where = (f"seeds {EVAL_SEEDS}..{EVAL_SEEDS + n['episodes'] - 1}" if cfg.eval_set == "standard"
+             else f"the long-horizon set: {n['episodes']} beyond 200 steps from seed {LONG_SEEDS}")
+    print(f"\nHeld-out houses ({where}), SR / SPL in %:\n"
+          f"{'':<22}{'Overall':>14}{'<50':>14}{'50-200':>14}{'>200':>14}")
     print(f"{'':<22}" + "      SR   SPL" * 4)
     for name, m in rows:
         cells = [m] + [m["bins"][b] for b in BINS]
@@ -2337,7 +2375,7 @@ def describe(policy, demos, delta):
 
 
 def report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics):
-    table([("No Training", untrained), (f"SFT ({cfg.sampling})", trained)])
+    table([("No Training", untrained), (f"SFT ({cfg.sampling})", trained)], cfg)
     print(f"instruction check: p(STOP) at the demonstrator's stops {check['right']:.3f} with the "
           f"right goal, {check['wrong']:.3f} with a wrong one (a grounded policy: far lower)")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
@@ -2357,8 +2395,7 @@ def value_error(G, V):
 
 def correlation(G, feature):
     """Pearson correlation of the returns G with a step feature over all steps (Tab. Feature)."""
-    g = np.concatenate(G)
-    f = np.concatenate(feature).astype(float)
+    g, f = np.concatenate(G), np.concatenate(feature).astype(float)
     return float(np.corrcoef(g, f)[0, 1]) if g.std() > 0 and f.std() > 0 else 0.0
 
 
@@ -2371,19 +2408,22 @@ class RLMeter:
         self.ve = {k: {b: np.zeros(2) for b in VE_RANGES} for k in KERNELS}  # sums and counts
         self.corr = {"timestep": [], "distance": []}
         self.seconds = np.zeros(2)  # in rollouts, in all
+        self.sigmas = []  # the training kernel's bandwidth at each update
 
-    def record(self, u, buffer, trajs, trained, stats, seconds, t_rollout):
-        """The update's metrics record; trained: the training kernel's (A, G, V) from rl_update."""
+    def record(self, u, buffer, trajs, trained, stats, seconds, t_rollout, sigma):
+        """The update's metrics record; trained: the training kernel's (A, G, V) from rl_update,
+        sigma its bandwidth (the other Gaussian kernel's too); --sigma auto records it."""
         cfg = self.cfg
         rewards, groups, dists = zip(*buffer)
         ve_by_kernel = {k: {} for k in KERNELS}
         for k in KERNELS:
             est = trained if k == cfg.kernel else hapo_advantages(
-                rewards, groups, len(trajs), k, cfg.sigma, cfg.gamma, dists=dists)
+                rewards, groups, len(trajs), k, sigma, cfg.gamma, dists=dists)
             for b, e in value_error(*est[1:]).items():
                 ve_by_kernel[k][b] = float(e.mean()) if len(e) else None
                 self.ve[k][b] += e.sum(), len(e)
         self.seconds += t_rollout, seconds
+        self.sigmas.append(sigma)
         G = trained[1]
         corr_t = correlation(G, [np.arange(len(g)) for g in G])
         corr_d = correlation(G, [t["dist"][:-1] for t in trajs])
@@ -2396,6 +2436,7 @@ class RLMeter:
                     steps=float(np.mean([len(t["actions"]) for t in trajs])),
                     seconds=round(seconds, 2), rollout_share=round(t_rollout / seconds, 3),
                     corr_t=corr_t, corr_d=corr_d, **ve, ve_by_kernel=ve_by_kernel,
+                    **({"sigma": sigma_text(sigma)} if cfg.sigma == "auto" else {}),
                     **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
 
     def correlations(self):
@@ -2407,8 +2448,13 @@ class RLMeter:
                 for k, v in self.ve.items()}
 
 
+def sigma_text(sigma):
+    """A bandwidth as names print it: 30, inf, auto."""
+    return sigma if sigma == "auto" else f"{sigma:g}"
+
+
 def run_name(cfg):
-    sigma = f"-s{cfg.sigma:g}" if cfg.kernel in GAUSSIAN else ""
+    sigma = f"-s{sigma_text(cfg.sigma)}" if cfg.kernel in GAUSSIAN else ""
     sparse = "-sparse" if cfg.reward == "sparse" else ""
     seed = f"-seed{cfg.seed}" if cfg.seed else ""  # runs of other training seeds beside seed 0's
     return f"rl-{cfg.kernel}{sigma}{sparse}{seed}"
@@ -2416,8 +2462,9 @@ def run_name(cfg):
 
 def kernel_name(kernel, sigma):
     """A kernel as the paper's Table IV (multi-turn RL) names it."""
-    return {"constant": "sigma=inf", "trajectory": "per-traj", "timestep": f"sigma={sigma:g}",
-            "distance": f"distance, {sigma:g}"}[kernel]
+    return {"constant": "sigma=inf", "trajectory": "per-traj",
+            "timestep": f"sigma={sigma_text(sigma)}", "distance": f"distance, {sigma_text(sigma)}"
+            }[kernel]
 
 
 def row_label(cfg):
@@ -2430,7 +2477,7 @@ def row_label(cfg):
 
 def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
     label = row_label(cfg)
-    table([("SFT", before), (label, after)])
+    table([("SFT", before), (label, after)], cfg)
     by_kernel = meter.value_errors()
     print("value error |G - V| of each kernel's baseline on the same buffers (trained with: *):")
     for k, v in by_kernel.items():
@@ -2441,12 +2488,16 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
           f"goal's distance {corr_G['distance']:.3f}")
     share = meter.seconds[0] / max(meter.seconds[1], 1e-9)
     print(f"{meter.seconds[1]:.0f} s in updates, {100 * share:.0f} % of it in rollouts")
+    chosen = {sigma_text(s): meter.sigmas.count(s) for s in SIGMA_GRID if s in meter.sigmas}
+    if cfg.sigma == "auto":
+        print("sigma chosen (updates): " + ", ".join(f"{s} ({n})" for s, n in chosen.items()))
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
     return finish("rl", dict(kernel=cfg.kernel, sigma=cfg.sigma if cfg.kernel in GAUSSIAN else None,
                              reward=cfg.reward, row=label, before=before, after=after,
                              value_error=by_kernel[cfg.kernel], value_error_by_kernel=by_kernel,
                              return_correlation=corr_G, episodes=u * ROLLOUT_BATCH, evals=evals,
-                             rollout_share=share, seconds=round(time.time() - t0, 1)), metrics)
+                             rollout_share=share, seconds=round(time.time() - t0, 1),
+                             **({"sigma_chosen": chosen} if cfg.sigma == "auto" else {})), metrics)
 
 
 # ---------------------------------------------------------------- evaluation seeds and the table
@@ -2470,10 +2521,33 @@ NOT_TRAINING = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every"
                 "eval_seeds", "train_seeds")
 
 
+LONG_SEEDS = 100_000  # the long-horizon set scans held-out episodes from here up
+
+
+def long_horizon_seeds(cfg):
+    """--eval-set long: the first eval_episodes held-out episodes from LONG_SEEDS up whose oracle
+    horizon is beyond 200 steps (the paper's ">200" bin), scanned once (each rank its share of
+    each 64) and cached in the run folder under a key of the world's code."""
+    key = cache_key(WORLD_CODE + (episode, greedy_action, horizon_bin, long_horizon_seeds),
+                    WORLD_CONSTANTS + ("LONG_SEEDS",), cfg.eval_episodes)
+    path = os.path.join(cfg.out, f"long-{key}.json")
+    with contextlib.suppress(OSError, ValueError), open(path) as f:
+        return json.load(f)
+    seeds, scanned = [], LONG_SEEDS
+    while len(seeds) < cfg.eval_episodes:
+        mine = my_share(list(range(scanned, scanned + 64)))
+        scanned += 64
+        seeds += gather_ranks([s for s in mine if horizon_bin(episode(s)[5]) == ">200"])
+    seeds = seeds[:cfg.eval_episodes]
+    save_atomic(path, lambda f: f.write(json.dumps(seeds).encode()))
+    return seeds
+
+
 def held_out(policy, cfg, label):
     """The held-out episodes, each rank rolling out its share (sampling keyed by the run seed and
     the episode seed: the same episodes for any number of ranks), all of them on every rank."""
-    seeds = my_share(list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes)))
+    seeds = list(range(EVAL_SEEDS, EVAL_SEEDS + cfg.eval_episodes))
+    seeds = my_share(long_horizon_seeds(cfg) if cfg.eval_set == "long" else seeds)
     keys = [(cfg.seed, s) for s in seeds]
     episodes = rollout(policy, seeds, keys, EVAL_STEPS, cfg.delta, rows=32, label=f"eval {label}")
     return gather_ranks(episodes)
@@ -2497,7 +2571,7 @@ def recorded_eval(policy, stem, cfg, seeds=None):
     """policy's held-out tables under evaluation seeds (default 0..eval_seeds-1), their mean and
     spread, per-episode figures; a seed stem.eval.json holds for these weights is read back."""
     seeds = list(range(cfg.eval_seeds)) if seeds is None else seeds
-    path = stem + ".eval.json"
+    path = stem + (".long" if cfg.eval_set == "long" else "") + ".eval.json"
     identity = dict(weights=digest(policy.state_dict()), dims=policy.dims,
                     episodes=cfg.eval_episodes, delta=cfg.delta)
     known, oracle = {}, None  # evaluation seed: (summary, per-episode figures)
@@ -2511,7 +2585,8 @@ def recorded_eval(policy, stem, cfg, seeds=None):
     known, oracle = gather_ranks([(known, oracle)])[0]  # rank 0's reading: it alone writes
     missing = [k for k in seeds if k not in known]
     for k in missing:
-        eps = held_out(policy, dataclasses.replace(cfg, seed=k), f"{os.path.basename(stem)} {k}")
+        label = f"{os.path.basename(path)[:-len('.eval.json')]} {k}"
+        eps = held_out(policy, dataclasses.replace(cfg, seed=k), label)
         known[k] = (summarize(eps), dict(success=[bool(e["success"]) for e in eps],
                                          spl=[float(e["spl"]) for e in eps],
                                          steps=[int(e["steps"]) for e in eps]))
@@ -2547,7 +2622,7 @@ def stage_eval(cfg, device):
     start_notes(path, ck, cfg)
     rec = recorded_eval(policy, path[:-3] if path.endswith(".pt") else path, cfg)
     table([(f"eval seed {k}", m) for k, m in zip(rec["eval_seeds"], rec["seeds"])]
-          + [("mean", rec["mean"])])
+          + [("mean", rec["mean"])], cfg)
     std = rec["std"]
     print(f"spread over the seeds (standard deviation): SR {std['sr']:.1f}, SPL {std['spl']:.1f}; "
           + ", ".join(f"{b} {std['bins'][b]['sr']:.1f}" for b in BINS))
@@ -2593,12 +2668,11 @@ def paired_difference(a, b, rng, n=2000):
     """The mean of a - b, (training seeds, evaluation seeds, episodes) paired cell by cell, and a
     bootstrap 95 % interval resampling seeds, seeds, then episodes, alike for both."""
     d = np.asarray(a, float) - np.asarray(b, float)
-    K, S, E = d.shape
 
     def counts(m):  # how often each of m items is drawn in each of n resamples of m
         return np.stack([np.bincount(rng.integers(m, size=m), minlength=m) for _ in range(n)])
     # a resample's mean: every cell weighted by how often its seed, seed and episode were drawn
-    boots = np.einsum("nk,ns,ne,kse->n", counts(K), counts(S), counts(E), d, optimize=True) / d.size
+    boots = np.einsum("nk,ns,ne,kse->n", *map(counts, d.shape), d, optimize=True) / d.size
     lo, hi = np.percentile(boots, [2.5, 97.5])
     return float(d.mean()), float(lo), float(hi)
 
@@ -2611,24 +2685,26 @@ def table_markdown(rows, paired, cfg):
     def cells(m, s):  # SR and SPL, mean ± standard deviation
         return [f"{m[k]:.1f} ± {s[k]:.1f}" for k in ("sr", "spl")]
     head = ("row", "runs", "± over", "SR", "SPL", "<50 SR / SPL", "50-200 SR / SPL",
-            ">200 SR / SPL", "run min")
-    lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}), "
-             f"evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± standard "
-             f"deviation.", "", md(*head), md(*["---"] * len(head))]
+            ">200 SR / SPL", "long set SR / SPL", "run min")
+    lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}; the "
+             f"long set: {cfg.eval_episodes} held-out episodes beyond 200 steps from "
+             f"{LONG_SEEDS}), evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± "
+             f"standard deviation.", "", md(*head), md(*["---"] * len(head))]
     for label, r in rows.items():
         m, s = r["mean"], r["std"]
         over = "training seeds" if r["runs"] > 1 else "evaluation seeds"
         bins = [" / ".join(cells(m["bins"][b], s["bins"][b])) for b in BINS]
+        far = " / ".join(cells(*r["long"])) if r["long"] else "-"
         minutes = f"{np.mean(r['seconds']) / 60:.1f}" if r["seconds"] else "-"
-        lines.append(md(label, r["runs"], over, *cells(m, s), *bins, minutes))
-    head = ("comparison", "paired runs", "SR", "SPL", "SR >200")
+        lines.append(md(label, r["runs"], over, *cells(m, s), *bins, far, minutes))
+    head = ("comparison", "paired runs", "SR", "SPL", "SR, long set")
     lines += ["", "run min: the wall time of the row's `--stage rl` runs (their two evaluations "
               "included), in minutes.", "",
               "Paired differences (points; bootstrap 95 % interval over training seeds, "
               "evaluation seeds and episodes):", "", md(*head), md(*["---"] * len(head))]
     for name, p in paired.items():
         lines.append(md(name, p["runs"], *(f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]"
-                                           if p[k] else "-" for k in ("sr", "spl", "sr>200"))))
+                                           if p[k] else "-" for k in ("sr", "spl", "sr_long"))))
     kernels = " / ".join(kernel_name(k, cfg.sigma) for k in KERNELS)
     head = ("row", "runs", f"all steps: {kernels}", "t < 200 (the same order)", "t >= 200",
             "corr(G, t) / corr(G, d)")
@@ -2653,17 +2729,20 @@ def table_markdown(rows, paired, cfg):
     return "\n".join(lines) + "\n"
 
 
-def table_figures(records, summaries, cfg):
+def table_figures(records, summaries, cfg, long):
     """Each row's figures over its runs (one run: over its evaluation seeds) and summary lines,
-    and TABLE_PAIRS' differences over the training seeds both rows have (SFT: every run's)."""
+    and TABLE_PAIRS' differences over the training seeds both rows have (SFT: every run's); beyond
+    200 steps from the long-horizon set's records (long: a row's, as records)."""
     def mean_known(xs):
         known = [x for x in xs if x is not None]
         return float(np.mean(known)) if known else None
+
+    def spread(recs):  # over runs; one run: over its evaluation seeds
+        return mean_and_std([r["mean"] for r in recs]) if len(recs) > 1 else (
+            recs[0]["mean"], recs[0]["std"])
     rows = {}
     for label, recs in records.items():
-        mean, std = recs[0]["mean"], recs[0]["std"]
-        if len(recs) > 1:
-            mean, std = mean_and_std([r["mean"] for r in recs])
+        mean, std = spread(recs)
         done = [x for x in summaries.get(label, []) if x is not None]
         ve = corr = None
         if label in summaries:  # an RL row (not No Training, SFT)
@@ -2671,16 +2750,18 @@ def table_figures(records, summaries, cfg):
                       for b in VE_RANGES} for k in KERNELS}
             corr = {f: mean_known([x["return_correlation"][f] for x in done]) for f in GAUSSIAN}
         rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=[x["seconds"] for x in done],
-                           value_error=ve, correlation=corr)
+                           value_error=ve, correlation=corr,
+                           long=spread(long[label]) if long.get(label) else None)
 
     def name(row):
         return row if row == "SFT" else row_label(
             dataclasses.replace(cfg, kernel=row[0], reward=row[1]))
     paired = {}
     for a, b in TABLE_PAIRS:
-        ours, theirs = records.get(name(a), []), records.get(name(b), [])
+        ours, theirs = (records.get(name(r), []) for r in (a, b))
+        ours_far, theirs_far = (long.get(name(r), []) for r in (a, b))
         if b == "SFT":  # one start for every run
-            theirs = theirs * len(ours)
+            theirs, theirs_far = theirs * len(ours), theirs_far * len(ours)
         n = min(len(ours), len(theirs))
         if n == 0:
             continue
@@ -2688,12 +2769,15 @@ def table_figures(records, summaries, cfg):
         # seeded by its name: a pair's interval is the same whichever other rows exist
         rng = np.random.default_rng([cfg.seed, zlib.crc32(comparison.encode())])
         p = paired[comparison] = dict(runs=n)
-        for key, column, pick in (("sr", "success", slice(None)), ("spl", "spl", slice(None)),
-                                  ("sr>200", "success", np.array(ours[0]["oracle"]) > 200)):
-            # (runs, evaluation seeds, episodes) of each row, the episodes pick selects
-            x, y = (np.array([[ep[column] for ep in r["per_episode"]] for r in rs[:n]])[..., pick]
-                    for rs in (ours, theirs))
-            p[key] = [100 * d for d in paired_difference(x, y, rng)] if x.size else None
+        for key, column, pair in (("sr", "success", (ours, theirs)), ("spl", "spl", (ours, theirs)),
+                                  ("sr_long", "success", (ours_far, theirs_far))):
+            if min(map(len, pair)) < n:  # a row not scored on the long-horizon set
+                p[key] = None
+                continue
+            # (runs, evaluation seeds, episodes) of each row
+            x, y = (np.array([[ep[column] for ep in r["per_episode"]] for r in rs[:n]])
+                    for rs in pair)
+            p[key] = [100 * d for d in paired_difference(x, y, rng)]
     return rows, paired
 
 
@@ -2716,12 +2800,14 @@ def stage_table(cfg, device):
         sys.exit(f"error: the untrained policy {sft_path} began from cannot be rebuilt (made by "
                  f"other code or options); make it anew: {make_sft}")
     start = digest(sft.state_dict())                  # where every RL run begins
+    far = dataclasses.replace(cfg, eval_set="long")  # No Training is not scored on it
     records = {"No Training": [recorded_eval(untrained, os.path.join(cfg.out, "untrained"), cfg)],
                "SFT": [recorded_eval(sft, sft_path[:-3], cfg)]}
+    long = {"SFT": [recorded_eval(sft, sft_path[:-3], far)]}
     summaries = {}  # each RL row's runs' summary lines, from their metrics files
 
     def write():
-        rows, paired = table_figures(records, summaries, cfg)
+        rows, paired = table_figures(records, summaries, cfg, long)
         md = table_markdown(rows, paired, cfg)
         save_atomic(path, lambda f: f.write(md.encode()))
         return rows, paired, md
@@ -2738,10 +2824,122 @@ def stage_table(cfg, device):
         remake = f"python longnav.py --stage table --out {cfg.out}"
         policy = load_checkpoint(stem + ".pt", device, remake)[0]
         records.setdefault(row_label(c), []).append(recorded_eval(policy, stem, cfg))
+        long.setdefault(row_label(c), []).append(recorded_eval(policy, stem, far))
         rows, paired, md = write()
     print("\n" + md + f"table: {path}")
     return finish("table", dict(rows=rows, paired=paired, table=path,
                                 seconds=round(time.time() - t0, 1)))
+
+
+# ---------------------------------------------------------------- the kernels on an offline buffer
+# Sec. V's value-error analysis: a checkpoint's rollouts of training houses, recorded once, as one
+# buffer of BUFFER trajectories, and on it every kernel's leave-one-out baseline (Eq. 4) for each
+# gamma and reward: its mean |G - V| (VE) and R^2, over all steps and in Tab. Horizon's two bins.
+# Those bins are episodes (oracle horizon to 200 steps, beyond), as the paper's SR columns; the
+# value errors an RL run records (value_error) split steps at t = 200 instead.
+KERNEL_GAMMAS, HORIZONS = (0.9, 0.95, 0.99), ("all", "<=200", ">200")
+
+
+def offline_buffer(policy, cfg):
+    """BUFFER rollouts of training episodes in groups of group_size at RL's step budget (each rank
+    its share), cached in the run folder under a key of the weights, code and settings."""
+    code = WORLD_CODE + (episode, NavEnv, look, Encoder, Pruner, KVCache, rope, Block, Policy,
+                         sample, rollout, training_episodes, offline_buffer)
+    key = cache_key(code, WORLD_CONSTANTS + ("RL_STEPS", "BUFFER", "TRAIN_SEEDS", "ROLLOUT_BATCH"),
+                    digest(policy.state_dict()), cfg.seed, cfg.group_size, cfg.delta)
+    path = os.path.join(cfg.out, f"buffer-{key}.json")
+    with contextlib.suppress(OSError, ValueError), open(path) as f:
+        return json.load(f)
+    rng = np.random.default_rng(cfg.seed)
+    seeds = np.concatenate([training_episodes(rng, cfg.group_size)
+                            for _ in range(-(-BUFFER // ROLLOUT_BATCH))])[:BUFFER].tolist()
+    mine = my_share(list(range(BUFFER)))
+    # keyed as an RL update 0 would be (an evaluation's keys are pairs)
+    trajs = rollout(policy, [seeds[i] for i in mine], [(cfg.seed, 0, i) for i in mine], RL_STEPS,
+                    cfg.delta, rows=32, label="offline buffer")
+    buf = [{k: t[k].tolist() if k in ("actions", "rewards", "dist") else int(t[k])
+            for k in ("seed", "actions", "rewards", "dist", "success", "oracle")}
+           for t in gather_ranks(trajs)]
+    save_atomic(path, lambda f: f.write(json.dumps(buf).encode()))
+    return buf
+
+
+def kernel_analysis(buf, sigma):
+    """(VE, R^2) of each baseline by (reward, gamma, baseline, horizon); and for Fig. 5 the dense
+    returns G and each baseline's V at the paper's gamma 0.95. The baselines: the timestep kernel
+    over SIGMA_GRID (sigma = inf: the constant kernel), per-traj, distance at sigma."""
+    kernels = [("timestep", s) for s in SIGMA_GRID[:-1]] + [
+        ("constant", 0), ("trajectory", 0), ("distance", sigma)]
+    lens = [len(b["actions"]) for b in buf]
+    far = np.array([horizon_bin(b["oracle"]) == ">200" for b in buf])
+    figures, fig5 = {}, {}
+    for reward in ("dense", "sparse"):
+        rewards = [b["rewards"] if reward == "dense" else outcome_rewards(b) for b in buf]
+        for gamma in KERNEL_GAMMAS:
+            G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]   # Eq. (3)
+            for kernel, s in kernels:
+                feat, K = kernel_features(kernel, s, lens, [b["seed"] for b in buf],
+                                          [b["dist"] for b in buf])
+                V = baseline(G, feat, K, len(G))                                      # Eq. (4)
+                for part, pick in zip(HORIZONS, (np.ones_like(far), ~far, far)):
+                    g, v = [x for x, p in zip(G, pick) if p], [x for x, p in zip(V, pick) if p]
+                    err = np.abs(np.concatenate(g) - np.concatenate(v)).mean() if g else np.nan
+                    r2 = r_squared(g, v) if g else np.nan
+                    figures[reward, gamma, kernel_name(kernel, s), part] = float(err), r2
+                if reward == "dense" and gamma == 0.95:
+                    fig5[kernel_name(kernel, s)] = G, V
+    return [kernel_name(*k) for k in kernels], figures, fig5
+
+
+def by_step(xs, k=10, least=16):
+    """Trajectories' per-step values averaged over the trajectories at each t, then over blocks of
+    k steps, up to the last t that at least `least` trajectories reach: (t, mean)."""
+    t = np.concatenate([np.arange(len(x)) for x in xs])
+    n = np.bincount(t)  # trajectories still going at t: never rising
+    T = max(int((n >= least).sum()), 1)
+    return binned(np.arange(T, dtype=float), np.bincount(t, np.concatenate(xs))[:T] / n[:T], k)
+
+
+def stage_kernels(cfg, device):
+    """Sec. V's value-error analysis of a checkpoint (default sft.pt) on one offline buffer:
+    kernels.md (each baseline's VE and R^2 by reward, gamma and horizon), R^2 as a heat map, and
+    the paper's Fig. 5 (the returns against t with two baselines; |G - V| by t)."""
+    path = cfg.checkpoint or os.path.join(cfg.out, "sft.pt")
+    buf = offline_buffer(load_checkpoint(path, device, make_command(path))[0], cfg)
+    names, figures, fig5 = kernel_analysis(buf, cfg.sigma)
+    rows = [(reward, gamma) for reward in ("dense", "sparse") for gamma in KERNEL_GAMMAS]
+    far = sum(horizon_bin(b["oracle"]) == ">200" for b in buf)
+    md = [f"The baselines of {path}'s {len(buf)} rollouts of training houses as one buffer ({far} "
+          f"beyond 200 steps): VE, the mean of |G - V|, and R^2 = 1 - mean (G - V)^2 / Var(G) in "
+          f"%; in all episodes, and in those of oracle horizon to 200 steps and beyond.", "",
+          "| reward | gamma | baseline | " + " | ".join(f"{h}: VE / R^2" for h in HORIZONS) + " |",
+          "| --- " * 6 + "|"]
+    md += [f"| {r} | {g:g} | {n} | " + " | ".join(f"{e:.3f} / {100 * r2:.1f}" for e, r2 in (
+        figures[r, g, n, h] for h in HORIZONS)) + " |" for r, g in rows for n in names]
+    md = "\n".join(md) + "\n"
+    save_atomic(os.path.join(cfg.out, "kernels.md"), lambda f: f.write(md.encode()))
+    short = [n.replace("sigma=", "").replace("distance, ", "dist ").replace("per-", "")
+             for n in names]
+    heat = heat_map("r2 %: the share of var(g) each baseline predicts, all steps (blue: most, "
+                    "red: worse than a constant)", [f"{r} {g:g}" for r, g in rows], short,
+                    [[100 * figures[r, g, n, "all"][1] for n in names] for r, g in rows])
+    G = fig5["sigma=30"][0]
+    t = np.concatenate([np.arange(len(g)) for g in G])
+    pick = np.random.default_rng(0).random(len(t)) < 0.05
+    a = plot("fig. 5a: returns g_t (5 %) and baselines v", [
+        ("g", t[pick], np.concatenate(G)[pick], 1), *((n, *by_step(fig5[n][1]), 0)
+                                                      for n in ("sigma=30", "sigma=inf"))], "t")
+    b = plot("fig. 5b: value error abs(g - v) by t", [
+        (n, *by_step([np.abs(g - v) for g, v in zip(*fig5[n])]), 0)
+        for n in ("sigma=30", "sigma=inf", "per-traj", kernel_name("distance", cfg.sigma))], "t")
+    pictures = {k: os.path.join(cfg.out, f"kernels-{k}.png") for k in ("heatmap", "fig5")}
+    write_png(pictures["heatmap"], heat)
+    write_png(pictures["fig5"], np.concatenate([a, b], 1))
+    print(md + f"table: {os.path.join(cfg.out, 'kernels.md')}; pictures: "
+          + ", ".join(pictures.values()))
+    r2 = {f"{r} {g:g}": {n: figures[r, g, n, "all"][1] for n in names} for r, g in rows}
+    return finish("kernels", dict(checkpoint=path, rollouts=len(buf), beyond_200=far, r2=r2,
+                                  **pictures))
 
 
 # ---------------------------------------------------------------- pictures
@@ -2751,8 +2949,7 @@ def write_png(path, img):
     raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
 
     def chunk(tag, data):
-        crc = zlib.crc32(tag + data) & 0xFFFFFFFF
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", crc)
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
     png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
     save_atomic(path, lambda f: f.write(png))
@@ -2761,8 +2958,7 @@ def write_png(path, img):
 def draw_map(house, path, cat, px=20):
     """Top-down picture: rooms tinted by type, walls, objects (targets framed), the path walked
     (dark to light), start (black disc) and end (white disc)."""
-    W, H = house.size
-    img = np.zeros((int(H * px), int(W * px), 3))
+    img = np.zeros((int(house.size[1] * px), int(house.size[0] * px), 3))
     ys, xs = (np.mgrid[0:img.shape[0], 0:img.shape[1]] + 0.5) / px
     for r, t in enumerate(house.types):
         x0, y0 = (r % house.cols) * ROOM_M, (r // house.cols) * ROOM_M
@@ -2802,8 +2998,9 @@ def draw_text(img, x, y, text, colour=(0, 0, 0), s=2):
 
 
 def plot(title, series, xlabel, w=420, h=300):
-    """One panel: series of (label, xs, ys, marker), lines or (marker) squares in the colour of the
-    line before; axes spanning the data exactly, ticks at their ends and middle; a legend."""
+    """One panel: series of (label, xs, ys, marker), lines (marker 0) or squares of half-width
+    marker in the colour of the line before; axes spanning the data exactly, ticks at their ends
+    and middle; a legend."""
     img = np.full((h, w, 3), 255, np.uint8)
     x0, x1, y0, y1 = 56, w - 12, 30, h - 34                    # the plot box, in pixels
     xs = np.concatenate([s[1] for s in series]).astype(float)
@@ -2835,7 +3032,7 @@ def plot(title, series, xlabel, w=420, h=300):
         ly = y0 + 8 + 14 * k
         if marker:
             for a, b in zip(u.astype(int), v.astype(int)):
-                img[b - 3:b + 4, a - 3:a + 4] = c
+                img[b - marker:b + marker + 1, a - marker:a + marker + 1] = c
             img[ly + 1:ly + 8, x0 + 11:x0 + 18] = c
         else:  # a line through the points, a dot every pixel along each segment
             n = np.maximum(np.abs(np.diff(u)), np.abs(np.diff(v))).astype(int) + 1
@@ -2848,6 +3045,27 @@ def plot(title, series, xlabel, w=420, h=300):
     return img
 
 
+def heat_map(title, rows, cols, values, cw=64, ch=22):
+    """A grid of labelled cells, each with its value, coloured from white (0) to blue (the largest)
+    and to red at as far below 0."""
+    left, top, top_value = 16 + 8 * max(map(len, rows)), 48, max(np.max(values), 1e-9)
+    img = np.full((top + ch * len(rows) + 8, max(left + cw * len(cols), 16 + 8 * len(title)), 3),
+                  255, np.uint8)
+    draw_text(img, 8, 8, title)
+    for j, c in enumerate(cols):
+        draw_text(img, left + cw * j + 4, top - 16, c)
+    for i, (r, vs) in enumerate(zip(rows, values)):
+        y = top + ch * i
+        draw_text(img, 8, y + 6, r)
+        for j, v in enumerate(vs):
+            w = float(np.clip(v / top_value, -1, 1))
+            img[y:y + ch - 2, left + cw * j:left + cw * (j + 1) - 2] = 255 - abs(w) * np.array(
+                (224, 136, 75) if w > 0 else (40, 200, 200))
+            ink = (255,) * 3 if w > 0.6 else (0,) * 3
+            draw_text(img, left + cw * j + 6, y + 6, f"{v:.1f}", ink)
+    return img
+
+
 def binned(xs, ys, k):
     """Means of consecutive blocks of k points (the last may be shorter)."""
     cut = np.arange(0, len(xs), k)
@@ -2857,7 +3075,8 @@ def binned(xs, ys, k):
 
 def learning_curves(out):
     """curves.png from the run folder's metrics: imitation loss by step; per RL run, rollout SR
-    (lines) and held-out SR (squares) by episode; each kernel's value error by update."""
+    (lines) and held-out SR (squares) by episode; each kernel's value error by update; the sigma
+    each --sigma auto run chose."""
     def read(f):  # the file's records (none if it is absent); a line torn by a kill is skipped
         path = os.path.join(out, f)
         for line in open(path) if os.path.exists(path) else []:
@@ -2866,7 +3085,7 @@ def learning_curves(out):
 
     def arr(recs, key):
         return np.array([r[key] for r in recs], float)
-    panels, sr, ve = [], [], []
+    panels, sr, ve, auto = [], [], [], []
     steps = [r for r in read("sft.jsonl") if "step" in r]
     if steps:
         loss = binned(arr(steps, "step"), arr(steps, "loss"), 50)
@@ -2883,7 +3102,11 @@ def learning_curves(out):
             held = [(0, end[0]["before"]["sr"])]
             held += [(e["update"] * ROLLOUT_BATCH, e["sr"]) for e in end[0]["evals"]]
             held += [(end[0]["episodes"], end[0]["after"]["sr"])]
-            sr.append((name + " held-out", *np.array(held).T, True))
+            sr.append((name + " held-out", *np.array(held).T, 3))
+        chosen = [(r["update"], math.log10(min(float(r["sigma"]), 1e3)))
+                  for r in ups if "sigma" in r]
+        if chosen:  # --sigma auto
+            auto.append((name, *np.array(chosen).T, False))
         if not ve or name.startswith("timestep"):  # the default kernel's run, where present
             ve_run = name
             ve = [(k, *binned(arr(ups, "update"), [r["ve_by_kernel"][k]["all"] for r in ups], 10),
@@ -2891,6 +3114,8 @@ def learning_curves(out):
     if sr:
         panels += [plot("rl: success rate %", sr, "episodes"),
                    plot(f"value error, {ve_run} buffers", ve, "update")]
+    if auto:
+        panels.append(plot("--sigma auto: log10 sigma (3: inf)", auto, "update"))
     if not panels:
         return None
     path = os.path.join(out, "curves.png")
@@ -2932,23 +3157,22 @@ def stage_show(cfg, device):
     summary = dict(seed=cfg.seed, category=category, success=d["success"],
                    steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
     maps = {"demonstrator": draw_map(h, d["path"], category)}  # who walked: the map of the walk
-    views = {"views": d["frames"]}  # the summary's key: the frames seen
+    views = {"views": tile(d["frames"])}  # the summary's key: the frames seen, tiled
     ck = newest_checkpoint(cfg.out)
     if os.path.exists(ck):
         policy = load_checkpoint(ck, device, make_command(ck))[0]
         ep = rollout(policy, [cfg.seed], [(cfg.seed, cfg.seed)], EVAL_STEPS, cfg.delta, rows=1)[0]
         frames, path = walk(cfg.seed, ep["actions"])
         maps[os.path.basename(ck)] = draw_map(h, path, category)
-        views["policy_views"] = np.stack(frames)
+        views["policy_views"] = tile(frames)
         print(f"policy {ck}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps, "
               f"SPL {ep['spl']:.2f}")
         summary.update(policy=ck, policy_success=bool(ep["success"]), policy_steps=int(ep["steps"]))
     gap = np.full((maps["demonstrator"].shape[0], 12, 3), 255, np.uint8)
-    summary["map"] = os.path.join(cfg.out, f"show-{cfg.seed}-map.png")
-    write_png(summary["map"], np.concatenate(sum([[m, gap] for m in maps.values()], [])[:-1], 1))
-    for key, frames in views.items():
+    pictures = dict(map=np.concatenate(sum([[m, gap] for m in maps.values()], [])[:-1], 1), **views)
+    for key, img in pictures.items():
         summary[key] = os.path.join(cfg.out, f"show-{cfg.seed}-{key.replace('_', '-')}.png")
-        write_png(summary[key], tile(frames))
+        write_png(summary[key], img)
     summary["curves"] = learning_curves(cfg.out)
     print(f"top-down map ({' | '.join(maps)}): {summary['map']}")
     print("what they saw (16 frames, left to right, top to bottom): "
@@ -3079,28 +3303,54 @@ STAGE_OPTIONS = {
              "layers", "heads", "strips")),
     "rl": ("rl (and the table's runs)", ("episodes", "kernel", "sigma", "gamma", "group_size",
                                          "reward", "rl_lr", "ppo_epochs", "eval_every")),
-    "eval": ("eval and table", ("eval_seeds", "train_seeds", "checkpoint"))}
+    "eval": ("eval, table and kernels", ("eval_seeds", "train_seeds", "eval_set", "checkpoint"))}
+# Each stage's options of those above (--stage X --help lists these)
+STAGE_READS = {"show": (), "bench": (), "sft": STAGE_OPTIONS["sft"][1],
+               "rl": STAGE_OPTIONS["rl"][1], "eval": ("eval_seeds", "eval_set", "checkpoint"),
+               "table": STAGE_OPTIONS["rl"][1] + ("eval_seeds", "train_seeds"),
+               "kernels": ("checkpoint", "group_size", "sigma")}
+# --smoke: every stage small enough for a class (sft, rl, eval, show each a minute or two)
+SMOKE = dict(demos=60, views=2000, pretrain_steps=200, sft_steps=400, episodes=64, eval_episodes=20)
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    pre = argparse.ArgumentParser(add_help=False)  # --stage X --help: the options X reads
+    pre.add_argument("--stage")
+    stage = pre.parse_known_args(argv)[0].stage
+    reads = STAGE_READS.get(stage, [n for _, names in STAGE_OPTIONS.values() for n in names])
     every = p.add_argument_group("options of every stage")
+    every.add_argument("--smoke", action="store_true", help="any stage small enough for a class "
+                       "(fewer demonstrations, views, steps, episodes: SMOKE), into runs/smoke")
     group = {}
     for title, names in STAGE_OPTIONS.values():
         group.update(dict.fromkeys(names, p.add_argument_group(f"options of {title}")))
     for f in dataclasses.fields(Config):
         group.get(f.name, every).add_argument(
-            "--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
-            choices=f.metadata["choices"], help=f.metadata["help"])
-    cfg = Config(**vars(p.parse_args(argv)))
+            "--" + f.name.replace("_", "-"), type=f.metadata["parse"], default=f.default,
+            choices=f.metadata["choices"], help=f.metadata["help"] if f.name in reads
+            or f.name not in group else argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.smoke:  # the preset's values where the command line gives none
+        p.set_defaults(out="runs/smoke", **SMOKE)
+        args = p.parse_args(argv)
+    del args.smoke
+    cfg = Config(**vars(args))
     for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
         v, lo, hi = getattr(cfg, f.name), f.metadata["lo"], f.metadata["hi"]
         flag = "--" + f.name.replace("_", "-")
+        if v == "auto":  # --sigma auto
+            continue
         if isinstance(v, float) and not math.isfinite(v):
             p.error(f"{flag} {v} must be a finite number")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             p.error(f"{flag} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
+    if cfg.sigma == "auto" and (cfg.kernel not in GAUSSIAN or cfg.stage in ("table", "kernels")):
+        p.error("--sigma auto chooses the bandwidth of an rl run's Gaussian kernel (--kernel "
+                "timestep or distance); the table's and kernels' rows take a number")
+    if cfg.eval_set == "long" and cfg.stage != "eval":
+        p.error("--eval-set long is for --stage eval (the table scores both sets itself)")
     if cfg.d_model % cfg.heads or (cfg.d_model // cfg.heads) % 2:
         p.error(f"--d-model {cfg.d_model} must be divisible by --heads {cfg.heads} into heads of "
                 f"an even width (RoPE turns pairs of channels)")
@@ -3129,7 +3379,7 @@ def gpu_a_rank(device, n):
 
 def run_stage(cfg, device):
     stages = {"show": stage_show, "bench": stage_bench, "sft": stage_sft, "rl": stage_rl,
-              "eval": stage_eval, "table": stage_table}
+              "eval": stage_eval, "table": stage_table, "kernels": stage_kernels}
     try:
         return stages[cfg.stage](cfg, device)
     except KeyboardInterrupt:  # outside a training loop (which saves its checkpoint itself)
@@ -3165,7 +3415,7 @@ def main(argv=None):
             tdist.destroy_process_group()
     n = cfg.ranks or (torch.cuda.device_count() if device.type == "cuda" else cores())
     n = min(n, PPO_BATCH, cfg.batch)
-    if cfg.stage in ("sft", "rl", "eval", "table") and n > 1:
+    if cfg.stage in ("sft", "rl", "eval", "table", "kernels") and n > 1:
         gpu_a_rank(device, n)
         return launch(run_stage, n, cfg, device, device=device)[0]
     return run_stage(cfg, device)

@@ -637,6 +637,38 @@ def test_degenerate_buffers_give_finite_documented_values():
     assert np.all(np.isfinite(V[1])) and np.all(np.isfinite(A[1])) and V[1][-1] == 0.0
 
 
+def test_r_squared_is_the_share_of_the_returns_variance_a_curve_of_t_explains():
+    """Returns that are a known curve of t plus noise (gamma = 0: G = r): the timestep baseline
+    recovers the curve, so R^2 is the curve's share of Var(G); the constant one predicts nothing."""
+    rng = np.random.default_rng(3)
+    steps = [np.arange(n) for n in rng.integers(60, 120, 300)]
+    G = [2 * np.sin(t / 12) + rng.normal(0, 0.7, len(t)) for t in steps]
+    curve = np.concatenate([2 * np.sin(t / 12) for t in steps])
+    share = curve.var() / (curve.var() + 0.7 ** 2)
+    V = L.hapo_advantages(G, list(range(300)), 300, "timestep", sigma=3.0, gamma=0.0)[2]
+    assert L.r_squared(G, V) == pytest.approx(share, abs=0.01)
+    flat = L.hapo_advantages(G, list(range(300)), 300, "constant", gamma=0.0)[2]
+    assert L.r_squared(G, flat) == pytest.approx(0.0, abs=1e-3)
+
+
+def test_sigma_auto_picks_the_sigma_a_plain_grid_search_picks():
+    """--sigma auto: of the grid 1, 3, 10, 30, 100, 300, inf, the sigma whose leave-one-out baseline
+    (the plain loop) has the least squared error over the buffer's steps. Returns with a trend in
+    t under noise: neither the narrowest nor the widest wins, and without leaving the trajectory
+    out the narrowest would (it predicts each step from itself)."""
+    rng = np.random.default_rng(11)
+    R = [np.sin(np.arange(n) / 4) + rng.normal(0, 1.0, n) for n in rng.integers(10, 30, 12)]
+    grid = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, math.inf)
+
+    def error(sigma):
+        G, V = naive_baseline(R, 0.0, sigma)
+        return np.mean(np.concatenate([(g - v) ** 2 for g, v in zip(G, V)]))
+    expect = min(grid, key=error)
+    assert expect not in (grid[0], grid[-1]) and L.SIGMA_GRID == grid
+    assert L.auto_sigma(R, list(range(12)), "timestep", 0.0) == expect
+
+
+
 # ============================================================ 4. training (Sec. IV-C)
 # Imitation (Eq. 10) and its length-balanced sampler; the PPO objective (Eq. 11) against autograd
 # of its plain form, its clips, KL and ClipCov; then tiny runs of the two stages.
@@ -1116,6 +1148,36 @@ def test_sparse_reward_is_the_outcome_alone(sft_run, tmp_path, monkeypatch, caps
     with open(tmp_path / "rl-constant-sparse.jsonl") as f:
         [update] = [r for r in map(json.loads, f) if "update" in r]
     assert update["ret"] == pytest.approx(update["sr"] / 100)  # the mean return is the SR
+
+
+def test_sigma_auto_trains_each_update_with_the_sigma_chosen_on_its_buffer(sft_run, tmp_path,
+                                                                         monkeypatch):
+    """--sigma auto: each update's advantages take the sigma auto_sigma chose on that update's whole
+    buffer (its rewards, as the plain grid search of the test above checks the choice); the
+    metrics record it per update and the summary counts them."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("sft.pt",))
+    monkeypatch.setattr(L, "RL_STEPS", 40)
+    monkeypatch.setattr(L, "EVAL_STEPS", 40)
+    chosen, used, args = [], [], []
+    real_auto, real_hapo = L.auto_sigma, L.hapo_advantages
+    monkeypatch.setattr(L, "auto_sigma", lambda r, *a: chosen.append((len(r), real_auto(r, *a)))
+                        or args.append((r, *a)) or chosen[-1][1])
+    monkeypatch.setattr(L, "hapo_advantages", lambda r, g, n, k, sigma, *a, **kw: used.append(
+        (k, sigma)) or real_hapo(r, g, n, k, sigma, *a, **kw))
+    s = L.main(TINY_RL + ["--out", str(tmp_path), "--episodes", "32", "--eval-episodes", "1",
+                          "--sigma", "auto"])
+    assert [n for n, _ in chosen] == [16, 32]                       # the buffer of each update
+    with open(tmp_path / "rl-timestep-sauto.jsonl") as f:
+        ups = [r for r in map(json.loads, f) if "update" in r]
+    assert [float(u["sigma"]) for u in ups] == [x for _, x in chosen]
+    assert used[::4] == [("timestep", x) for _, x in chosen]      # the training kernel's, first
+    for r, groups, kernel, gamma, dists in args:                  # on the estimator's own inputs
+        assert (kernel, gamma, len(groups), len(dists)) == ("timestep", 0.95, len(r), len(r))
+    counts = {}
+    for _, x in chosen:
+        counts[L.sigma_text(x)] = counts.get(L.sigma_text(x), 0) + 1
+    assert s["sigma_chosen"] == counts and s["sigma"] == "auto"
 
 
 def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypatch):
@@ -2022,15 +2084,17 @@ def _synthetic_record(rng, p, seeds=3, n=60):
 
 def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     """Each claim's difference is a - b over the training seeds both rows have (SFT: the one
-    start of every run), seed k against seed k, and beyond 200 steps over those episodes alone; a
-    pair's interval is the same whichever other rows exist; a row's figures are the mean and the
-    n - 1 spread of its runs' means, and of its runs' value errors those known."""
+    start of every run), seed k against seed k, and beyond 200 steps over the long-horizon set's
+    records; a pair's interval is the same whichever other rows exist; a row's figures are the
+    mean and the n - 1 spread of its runs' means, and of its runs' value errors those known."""
     rng = np.random.default_rng(0)
     sft, inf = [_synthetic_record(rng, 0.3)], [_synthetic_record(rng, 0.5)]
     s30 = [_synthetic_record(rng, 0.7), _synthetic_record(rng, 0.6)]
     rpp = [_synthetic_record(rng, 0.4), _synthetic_record(rng, 0.45)]
     records = {"SFT": sft, "HAPO (sigma=30)": s30, "HAPO (sigma=inf)": inf,
                "REINFORCE++ (sparse)": rpp}
+    long = {k: [_synthetic_record(rng, 0.2 + i / 10, n=40) for _ in v]
+            for i, (k, v) in enumerate(records.items())}            # the long-horizon set's
 
     def summary(seconds, ve_timestep_far):  # an RL run's metrics summary line
         ve = {k: {"all": 1.0 + i / 10, "t<200": 1.0 + i / 10, "t>=200": 1.0 + i / 10}
@@ -2041,34 +2105,42 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     summaries = {"HAPO (sigma=30)": [summary(60, 0.5), summary(120, None)],
                  "HAPO (sigma=inf)": [None]}                         # a run without its summary
     cfg = L.parse_args([])
-    rows, paired = L.table_figures(records, summaries, cfg)
+    rows, paired = L.table_figures(records, summaries, cfg, long)
     assert list(paired) == ["HAPO (sigma=30) - SFT", "REINFORCE++ (sparse) - SFT",
                             "HAPO (sigma=inf) - REINFORCE++ (sparse)",
                             "HAPO (sigma=30) - HAPO (sigma=inf)"]     # no per-traj, no distance
 
-    def success(recs, far=False):  # (runs, seeds, episodes)
-        x = np.array([[e["success"] for e in r["per_episode"]] for r in recs], float)
-        return x[..., np.array(recs[0]["oracle"]) > 200] if far else x
-    for name, a, b, n in (("HAPO (sigma=30) - SFT", s30, sft * 2, 2),
-                          ("REINFORCE++ (sparse) - SFT", rpp, sft * 2, 2),
-                          ("HAPO (sigma=inf) - REINFORCE++ (sparse)", inf, rpp[:1], 1),
-                          ("HAPO (sigma=30) - HAPO (sigma=inf)", s30[:1], inf, 1)):
+    def success(recs):  # (runs, seeds, episodes)
+        return np.array([[e["success"] for e in r["per_episode"]] for r in recs], float)
+    for name, a, b, n in (("HAPO (sigma=30) - SFT", "HAPO (sigma=30)", "SFT", 2),
+                          ("REINFORCE++ (sparse) - SFT", "REINFORCE++ (sparse)", "SFT", 2),
+                          ("HAPO (sigma=inf) - REINFORCE++ (sparse)", "HAPO (sigma=inf)",
+                           "REINFORCE++ (sparse)", 1),
+                          ("HAPO (sigma=30) - HAPO (sigma=inf)", "HAPO (sigma=30)",
+                           "HAPO (sigma=inf)", 1)):
         p = paired[name]
         assert p["runs"] == n
-        assert p["sr"][0] == pytest.approx(100 * (success(a) - success(b)).mean())
-        assert p["sr>200"][0] == pytest.approx(100 * (success(a, True) - success(b, True)).mean())
+        for key, recs in (("sr", records), ("sr_long", long)):
+            ours, theirs = recs[a][:n], (recs[b] * n)[:n]
+            assert p[key][0] == pytest.approx(100 * (success(ours) - success(theirs)).mean())
         assert p["sr"][1] < p["sr"][0] < p["sr"][2]
         assert p["spl"][0] == pytest.approx(0.8 * p["sr"][0])             # spl = 0.8 x success
     # seed k against seed k: a row against a copy of itself differs by exactly nothing
-    same = L.table_figures(dict(records, **{"HAPO (sigma=inf)": list(s30)}), {}, cfg)[1]
+    same = L.table_figures(dict(records, **{"HAPO (sigma=inf)": list(s30)}), {}, cfg, long)[1]
     assert same["HAPO (sigma=30) - HAPO (sigma=inf)"]["sr"] == [0.0, 0.0, 0.0]
-    fewer = L.table_figures({k: v for k, v in records.items() if "REINFORCE" not in k}, {}, cfg)[1]
+    fewer = L.table_figures({k: v for k, v in records.items() if "REINFORCE" not in k}, {}, cfg,
+                            long)[1]
     assert list(fewer) == ["HAPO (sigma=30) - SFT", "HAPO (sigma=30) - HAPO (sigma=inf)"]
     assert all(fewer[k] == paired[k] for k in fewer)
     means = [100 * success([r]).mean() for r in s30]
     assert rows["HAPO (sigma=30)"]["mean"]["sr"] == pytest.approx(np.mean(means))
     assert rows["HAPO (sigma=30)"]["std"]["sr"] == pytest.approx(np.std(means, ddof=1))
     assert rows["SFT"]["std"] == sft[0]["std"] and rows["SFT"]["runs"] == 1
+    far = [100 * success([r]).mean() for r in long["HAPO (sigma=30)"]]
+    assert rows["HAPO (sigma=30)"]["long"][0]["sr"] == pytest.approx(np.mean(far))
+    unscored = L.table_figures(records, {}, cfg, dict(long, SFT=[]))
+    assert unscored[0]["SFT"]["long"] is None
+    assert unscored[1]["HAPO (sigma=30) - SFT"]["sr_long"] is None
     ve = rows["HAPO (sigma=30)"]["value_error"]
     assert ve["timestep"]["t>=200"] == 0.5 and ve["distance"]["all"] == pytest.approx(1.3)
     assert rows["HAPO (sigma=30)"]["seconds"] == [60, 120]
@@ -2082,6 +2154,76 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     unknown = " | ".join(["- / - / - / -"] * 3)                    # its run without a summary
     assert md[-1] == f"| HAPO (sigma=inf) | 1 | {unknown} | - / - |"
     assert "| HAPO (sigma=30) | 2 | training seeds | " in "\n".join(md)
+
+
+def test_the_long_horizon_set_is_every_held_out_episode_beyond_200_steps_from_its_start(
+        tmp_path, monkeypatch):
+    """--eval-set long: the first N held-out episodes from LONG_SEEDS up whose oracle horizon is
+    beyond 200 steps, none skipped and none of another set (training, the instruction check, the
+    standard evaluation); scanned once, then read back; and what --eval-set long rolls out."""
+    cfg = L.parse_args(["--out", str(tmp_path), "--eval-episodes", "6", "--eval-set", "long"])
+    seeds = L.long_horizon_seeds(cfg)
+    assert len(seeds) == 6 and seeds == sorted(seeds) and seeds[0] >= L.LONG_SEEDS
+    assert seeds[-1] < L.CHECK_SEEDS < L.TRAIN_SEEDS and L.LONG_SEEDS >= cfg.eval_episodes
+    horizon = {s: L.episode(s)[5] for s in range(L.LONG_SEEDS, seeds[-1] + 1)}
+    assert seeds == [s for s, h in horizon.items() if h > 200]
+    monkeypatch.setattr(L, "horizon_bin", None)               # read back: nothing scanned
+    assert L.long_horizon_seeds(cfg) == seeds
+    rolled = []
+    monkeypatch.setattr(L, "rollout", lambda policy, s, keys, *a, **k: rolled.append(s) or [])
+    L.held_out(None, cfg, "x")
+    assert rolled == [seeds]
+
+
+def test_kernels_stage_scores_each_baseline_on_one_offline_buffer(sft_run, tmp_path, monkeypatch):
+    """--stage kernels: the checkpoint's rollouts of training houses in groups, recorded once as one
+    buffer; each baseline's mean |G - V| and R^2 there, recomputed here with the plain
+    leave-one-out regressions (the constant kernel: the mean of the other trajectories' steps;
+    sigma = 30: naive_baseline), over all episodes and those to and beyond 200 steps; the
+    pictures."""
+    out, _ = sft_run
+    _copy_caches(out, tmp_path, ("sft.pt",))
+    monkeypatch.setattr(L, "BUFFER", 8)
+    monkeypatch.setattr(L, "RL_STEPS", 60)
+    argv = ["--stage", "kernels", "--out", str(tmp_path), "--device", "cpu", "--ranks", "1"]
+    first = L.main(argv)
+    [path] = [f for f in os.listdir(tmp_path) if f.startswith("buffer-")]
+    buf = json.loads((tmp_path / path).read_text())
+    assert len(buf) == 8 and len({b["seed"] for b in buf}) == 2          # 2 houses, 4 rollouts each
+    assert all(b["seed"] >= L.TRAIN_SEEDS and len(b["rewards"]) <= 60 for b in buf)
+    for b in buf[::3]:                       # successes, for the sparse rows (a tiny policy has none)
+        b["success"] = 1
+    (tmp_path / path).write_text(json.dumps(buf))
+    monkeypatch.setattr(L.NavEnv, "reset", None)                       # the buffer is read back
+    s = L.main(argv)
+    assert s["r2"]["dense 0.9"] == first["r2"]["dense 0.9"]
+    far = np.array([b["oracle"] > 200 for b in buf])
+    dense = [np.array(b["rewards"]) for b in buf]
+    sparse = [np.r_[np.zeros(len(r) - 1), float(b["success"])] for r, b in zip(dense, buf)]
+
+    def mean_of_others(G, same=lambda i, j: True):  # V of the constant or per-traj kernel
+        return [np.full(len(G[i]), np.concatenate([g for j, g in enumerate(G) if j != i
+                                                    and same(i, j)]).mean()) for i in range(8)]
+    md = (tmp_path / "kernels.md").read_text()
+    G = [returns(r, 0.9) for r in dense]
+    house = lambda i, j: buf[i]["seed"] == buf[j]["seed"]  # noqa: E731
+    V = {("dense", "sigma=inf"): mean_of_others(G), ("dense", "per-traj"): mean_of_others(G, house),
+         ("dense", "sigma=30"): naive_baseline(dense, 0.9, 30.0)[1],
+         ("sparse", "sigma=inf"): mean_of_others([returns(r, 0.9) for r in sparse])}
+    for (reward, name), v in V.items():
+        G = [returns(r, 0.9) for r in (dense if reward == "dense" else sparse)]
+        cells = []
+        for pick in (np.ones(8, bool), ~far, far):
+            g = np.concatenate([x for x, p in zip(G, pick) if p] or [np.zeros(0)])
+            e = g - np.concatenate([x for x, p in zip(v, pick) if p] or [np.zeros(0)])
+            cells.append(f"{np.abs(e).mean():.3f} / {100 * (1 - (e ** 2).mean() / g.var()):.1f}"
+                         if len(g) else "nan / nan")
+        assert f"| {reward} | 0.9 | {name} | " + " | ".join(cells) + " |" in md.splitlines()
+        e = np.concatenate([a - b for a, b in zip(G, v)])
+        r2 = 1 - np.mean(e ** 2) / np.concatenate(G).var()
+        assert s["r2"][f"{reward} 0.9"][name] == pytest.approx(r2, abs=1e-12)
+    for picture in ("heatmap", "fig5"):
+        assert _read_png(s[picture])[2].shape[0] > 100
 
 
 def test_a_run_summary_is_read_only_from_a_whole_rl_metrics_file(tmp_path):
@@ -2152,9 +2294,12 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
                         or real_held_out(policy, cfg, label))
     first = L.main(argv)
     # every checkpoint under each evaluation seed once: the RL stage's own evaluations (the SFT
-    # start's and the run's, under its training seed 0) are the table's, not rolled out again
+    # start's and the run's, under its training seed 0) are the table's, not rolled out again;
+    # and each but the untrained policy once on the long-horizon set
     runs = ("rl-timestep-s30", "rl-constant")
-    assert sorted(rolled) == sorted(f"{c} {k}" for c in ("untrained", "sft") + runs for k in (0, 1))
+    standard = [f"{c} {k}" for c in ("untrained", "sft") + runs for k in (0, 1)]
+    assert sorted(rolled) == sorted(standard + [f"{c}.long {k}" for c in ("sft",) + runs
+                                                for k in (0, 1)])
     assert list(first["rows"]) == ["No Training", "SFT", "HAPO (sigma=30)", "HAPO (sigma=inf)"]
     with open(tmp_path / "rl-constant.eval.json") as f:
         rec = json.load(f)
@@ -2265,7 +2410,7 @@ def test_help_groups_the_options_by_the_stage_that_reads_them(capsys):
         L.main(["--help"])
     out = capsys.readouterr().out
     heads = [out.index(h) for h in ("options of every stage", "options of sft", "options of rl",
-                                    "options of eval and table")]
+                                    "options of eval, table and kernels")]
     assert heads == sorted(heads)
 
     def group(flag):  # 1 to 4: the heading the option stands under
@@ -2273,6 +2418,21 @@ def test_help_groups_the_options_by_the_stage_that_reads_them(capsys):
     flags = ("--seed", "--delta", "--sft-steps", "--heads", "--sigma", "--eval-every",
              "--eval-seeds", "--checkpoint")
     assert [group(f) for f in flags] == [1, 1, 2, 2, 3, 3, 4, 4]
+    for stage, shown, hidden in (("rl", "--sigma", ("--sft-steps", "--checkpoint")),
+                                 ("kernels", "--checkpoint", ("--sft-steps", "--eval-seeds")),
+                                 ("show", "--seed", ("--sigma", "--sft-steps", "--checkpoint"))):
+        with pytest.raises(SystemExit):                        # --stage X --help: what X reads
+            L.main(["--stage", stage, "--help"])
+        out = capsys.readouterr().out
+        assert shown + " " in out and not any(h + " " in out for h in hidden), stage
+
+
+def test_smoke_sets_a_small_run_that_the_command_line_still_overrides():
+    smoke = L.parse_args(["--smoke"])
+    assert smoke.out == "runs/smoke" and (smoke.demos, smoke.episodes) == (60, 64)
+    mine = L.parse_args(["--smoke", "--demos", "5", "--out", "x"])
+    assert (mine.demos, mine.out, mine.episodes) == (5, "x", 64)
+    assert L.parse_args([]) == L.Config()                        # without it: the defaults
 
 
 def test_a_stage_says_when_it_overwrites_a_checkpoint_of_other_options(sft_run, tmp_path, capsys):
@@ -2400,6 +2560,18 @@ def test_learning_curves_put_the_curve_where_its_data_say(tmp_path):
     for x, y in zip(px.round().astype(int), py.round().astype(int)):
         assert curve[y - 1:y + 2, x].any(), (x, y)
     assert curve[:, x0 + 1:x1].sum() > 2 * (x1 - x0)                      # a line, not just points
+
+
+def test_heat_map_colours_each_cell_by_its_value():
+    """White at 0, blue at the largest value, red as far below 0: each cell's colour, found in the
+    picture, in the order of the row."""
+    img = L.heat_map("t", ["a"], ["x", "y", "z", "w"], [[2.0, 0.0, -2.0, 1.0]]).astype(int)
+    blue, red, white, half = (255 - np.array([[224, 136, 75], [40, 200, 200], [0, 0, 0],
+                                              [112, 68, 37.5]])).astype(int)
+    x = [np.flatnonzero(np.all(img == c, -1).any(0)) for c in (blue, red, half)]
+    assert all(len(c) > 40 for c in x) and x[0].max() < x[1].min() < x[1].max() < x[2].min()
+    cell = img[66, x[0].max() + 10:x[1].min() - 10]              # the middle cell: white
+    assert np.all(cell == white)
 
 
 def test_png_writer_round_trips():
