@@ -12,6 +12,7 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
     python longnav.py --stage eval    # a checkpoint's held-out table over evaluation seeds
     python longnav.py --stage table   # the paper's Table IV: every RL row over training seeds
     python longnav.py --stage show    # pictures: the walks of demonstrator and policy, curves
+    python longnav.py --stage kernels # what each kernel's baseline predicts of the returns
     python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
     torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft, rl, eval and
                                                         # table use every core by default: --ranks)
@@ -31,13 +32,15 @@ written out in the comment above it or in its function's docstring.
   3. HAPO (Sec. III-C, IV-B)        discounted_returns: G (Eq. 3); kernel_features: f and K
                                     (Eq. 9); baseline: the leave-one-out V (Eq. 4); whiten:
                                     A_norm (Eq. 11); hapo_advantages: all of it; beside it the
-                                    special cases (REINFORCE++; GRPO, RLOO: baseline(outcome))
+                                    special cases (REINFORCE++; GRPO, RLOO: baseline(outcome));
+                                    auto_sigma: sigma chosen on the buffer (--sigma auto)
   4. Training (Sec. IV-C)           LengthSampler, il_loss, il_step (Eq. 10); ppo_terms, clipcov,
                                     ppo_loss, ppo_update (Eq. 11); stage_sft, rl_update, stage_rl
   Appendix A, the world (Habitat's stand-in): the house, its physics, the occupancy grid and its
     geodesic fields, the camera, the episodes, the demonstrator, the encoder's pretraining.
   Appendix B, the machinery: ranks, caches and checkpoints, metrics and reports, evaluation
-    records and the table, pictures, the bench, the CLI.
+    records, the long-horizon set and the table, the kernels on an offline buffer (Sec. V's
+    value-error analysis), pictures, the bench, the CLI.
 The method reaches the appendices through these names only: episode, Body, render, IMG_H, IMG_W,
 pretrain_encoder (A); my_share, gather_ranks, all_cat, sum_ranks, broadcast_weights, apply_grads
 (the ranks' shares; the optimiser step, its gradient clipped to norm 1: not in the paper);
@@ -141,9 +144,9 @@ class Config:
                             lo=1)
     checkpoint: str = _opt("", "eval: the checkpoint (default: the newest RL one in --out, else "
                                "sft.pt); kernels: its rollouts (default: sft.pt)")
-    ranks: int = _opt(0, "processes for sft, rl, eval and table (torch.distributed data "
-                         "parallel): 0 = one per core, at most 4 (one per GPU on CUDA); 1 = a "
-                         "single process", lo=0, hi=4)
+    ranks: int = _opt(0, "processes for sft, rl, eval, table and kernels (torch.distributed "
+                         "data parallel): 0 = one per core, at most 4 (one per GPU on CUDA); 1 = "
+                         "a single process", lo=0, hi=4)
     # model (defaults sized for a CPU)
     d_model: int = _opt(64, "transformer width", lo=8)
     layers: int = _opt(2, "transformer blocks", lo=1)
@@ -779,24 +782,15 @@ def hapo_advantages(rewards, groups, n_new, kernel="timestep", sigma=30.0, gamma
     return whiten(A), G, V
 
 
-# How well a baseline predicts the returns, and the bandwidth chosen by it. The paper tunes sigma
-# and gamma by "value-error analysis on an offline rollout dataset" (Sec. V, Fig. 5) and says it
-# "can be extended to automated bandwidth tuning using an online rollout buffer": --sigma auto.
+# --sigma auto: the paper tunes sigma offline (Sec. V; --stage kernels) and says it "can be
+# extended to automated bandwidth tuning using an online rollout buffer".
 SIGMA_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, math.inf)
 
 
-def r_squared(G, V):
-    """The share of the returns' variance the baseline predicts: 1 - mean (G - V)^2 / Var(G)."""
-    g, v = np.concatenate(G), np.concatenate(V)
-    return float(1 - np.mean((g - v) ** 2) / g.var()) if g.var() > 0 else 0.0
-
-
 def auto_sigma(rewards, groups, kernel, gamma, dists=None):
-    """The grid's sigma whose leave-one-out baseline (Eq. 4) over the whole buffer has the least
-    squared error (the first of equals). V_t^i leaves trajectory i out, so its error is a held-out
-    one: cross-validation on the buffer, at no extra rollout. Sigma = inf is the constant kernel.
-    Squared, not the paper's |G - V|: R^2's error. The buffer holds the last updates' policies,
-    and the house's other rollouts stay in: held out per trajectory, not per house."""
+    """The grid's sigma whose leave-one-out baseline (Eq. 4) over the whole buffer errs least,
+    squared (the first of equals). V_t^i leaves trajectory i out (not its house's other rollouts),
+    so the error is held out: cross-validation at no extra rollout. Sigma = inf: constant."""
     G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (3)
 
     def error(sigma):
@@ -1107,9 +1101,8 @@ def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
     # returns take the run's gamma (the paper's 0.95; REINFORCE++'s libraries default to 1), and
     # its objective is every row's: the KL in the loss (not in the reward), dual clip, ClipCov
     loo = not (cfg.kernel == "constant" and cfg.reward == "sparse")
-    sigma = cfg.sigma
-    if sigma == "auto":  # chosen on the buffer the advantages regress over (auto_sigma)
-        sigma = auto_sigma(rewards, groups, cfg.kernel, cfg.gamma, dists)
+    auto = cfg.sigma == "auto"  # sigma chosen on the buffer the advantages regress over
+    sigma = auto_sigma(rewards, groups, cfg.kernel, cfg.gamma, dists) if auto else cfg.sigma
     est = hapo_advantages(rewards, groups, len(trajs), cfg.kernel, sigma, cfg.gamma, loo, dists)
     A = est[0]  # est = (whitened A, G, V) of the new trajectories
     stats = []
@@ -1146,10 +1139,9 @@ def stage_rl(cfg, device):
     try:
         for u in range(1, updates + 1):
             t_u = time.time()
-            trajs, est, stats, t_rollout, sigma = rl_update(policy, ref, opt, cfg, buffer, u, rng,
-                                                            gen)
+            trajs, est, stats, t_roll, sigma = rl_update(policy, ref, opt, cfg, buffer, u, rng, gen)
             done = u
-            rec = meter.record(u, buffer, trajs, est, stats, time.time() - t_u, t_rollout, sigma)
+            rec = meter.record(u, buffer, trajs, est, stats, time.time() - t_u, t_roll, sigma)
             log_metrics(metrics, rec)
             progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"],
                             ent=rec["entropy"])
@@ -2838,6 +2830,12 @@ def stage_table(cfg, device):
 # Those bins are episodes (oracle horizon to 200 steps, beyond), as the paper's SR columns; the
 # value errors an RL run records (value_error) split steps at t = 200 instead.
 KERNEL_GAMMAS, HORIZONS = (0.9, 0.95, 0.99), ("all", "<=200", ">200")
+
+
+def r_squared(G, V):
+    """The share of the returns' variance the baseline predicts: 1 - mean (G - V)^2 / Var(G)."""
+    g, v = np.concatenate(G), np.concatenate(V)
+    return float(1 - np.mean((g - v) ** 2) / g.var()) if g.var() > 0 else 0.0
 
 
 def offline_buffer(policy, cfg):

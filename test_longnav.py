@@ -2161,14 +2161,16 @@ def test_the_long_horizon_set_is_every_held_out_episode_beyond_200_steps_from_it
     """--eval-set long: the first N held-out episodes from LONG_SEEDS up whose oracle horizon is
     beyond 200 steps, none skipped and none of another set (training, the instruction check, the
     standard evaluation); scanned once, then read back; and what --eval-set long rolls out."""
-    cfg = L.parse_args(["--out", str(tmp_path), "--eval-episodes", "6", "--eval-set", "long"])
+    cfg = L.parse_args(["--stage", "eval", "--out", str(tmp_path), "--eval-episodes", "6",
+                        "--eval-set", "long"])
     seeds = L.long_horizon_seeds(cfg)
     assert len(seeds) == 6 and seeds == sorted(seeds) and seeds[0] >= L.LONG_SEEDS
     assert seeds[-1] < L.CHECK_SEEDS < L.TRAIN_SEEDS and L.LONG_SEEDS >= cfg.eval_episodes
     horizon = {s: L.episode(s)[5] for s in range(L.LONG_SEEDS, seeds[-1] + 1)}
     assert seeds == [s for s, h in horizon.items() if h > 200]
-    monkeypatch.setattr(L, "horizon_bin", None)               # read back: nothing scanned
+    monkeypatch.setattr(L, "my_share", None)                  # read back: nothing scanned
     assert L.long_horizon_seeds(cfg) == seeds
+    monkeypatch.undo()
     rolled = []
     monkeypatch.setattr(L, "rollout", lambda policy, s, keys, *a, **k: rolled.append(s) or [])
     L.held_out(None, cfg, "x")
