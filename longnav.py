@@ -3307,7 +3307,7 @@ STAGE_READS = {"show": (), "bench": (), "sft": STAGE_OPTIONS["sft"][1],
                "rl": STAGE_OPTIONS["rl"][1], "eval": ("eval_seeds", "eval_set", "checkpoint"),
                "table": STAGE_OPTIONS["rl"][1] + ("eval_seeds", "train_seeds"),
                "kernels": ("checkpoint", "group_size", "sigma")}
-# --smoke: every stage small enough for a class (sft, rl, eval, show each a minute or two)
+# --smoke: sft, rl, eval and show small enough for a class (the table and kernels keep their sizes)
 SMOKE = dict(demos=60, views=2000, pretrain_steps=200, sft_steps=400, episodes=64, eval_episodes=20)
 
 
@@ -3319,8 +3319,9 @@ def parse_args(argv=None):
     stage = pre.parse_known_args(argv)[0].stage
     reads = STAGE_READS.get(stage, [n for _, names in STAGE_OPTIONS.values() for n in names])
     every = p.add_argument_group("options of every stage")
-    every.add_argument("--smoke", action="store_true", help="any stage small enough for a class "
-                       "(fewer demonstrations, views, steps, episodes: SMOKE), into runs/smoke")
+    every.add_argument("--smoke", action="store_true", help="sft, rl, eval, show small enough for "
+                       "a class (fewer demonstrations, views, steps, episodes: SMOKE), into "
+                       "runs/smoke")
     group = {}
     for title, names in STAGE_OPTIONS.values():
         group.update(dict.fromkeys(names, p.add_argument_group(f"options of {title}")))
