@@ -2159,7 +2159,7 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     assert f"| {m['sr']:.1f} ± {sd['sr']:.1f} / {m['spl']:.1f} ± {sd['spl']:.1f} | " in row
     d = paired["HAPO (sigma=30) - SFT"]["sr_long"]
     [line] = [x for x in md if x.startswith("| HAPO (sigma=30) - SFT | 2 |")]
-    assert line.endswith(f"| {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] |")   # SR, long set: last
+    assert line.endswith(f"| {d[0]:+.1f} [{d[1]:+.1f}, {d[2]:+.1f}] |")  # the long set's SR
 
 
 def test_the_long_horizon_set_is_every_held_out_episode_beyond_200_steps_from_its_start(
