@@ -2199,7 +2199,7 @@ def test_kernels_stage_scores_each_baseline_on_one_offline_buffer(sft_run, tmp_p
     buf = json.loads((tmp_path / path).read_text())
     assert len(buf) == 8 and len({b["seed"] for b in buf}) == 2          # 2 houses, 4 rollouts each
     assert all(b["seed"] >= L.TRAIN_SEEDS and len(b["rewards"]) <= 60 for b in buf)
-    for b in buf[::3]:                       # successes, for the sparse rows (a tiny policy has none)
+    for b in buf[::3]:                    # successes for the sparse rows (a tiny policy has none)
         b["success"] = 1
     (tmp_path / path).write_text(json.dumps(buf))
     monkeypatch.setattr(L.NavEnv, "reset", None)                       # the buffer is read back
