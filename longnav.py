@@ -792,10 +792,11 @@ def auto_sigma(rewards, groups, kernel, gamma, dists=None):
     squared (the first of equals). V_t^i leaves trajectory i out (not its house's other rollouts),
     so the error is held out: cross-validation at no extra rollout. Sigma = inf: constant."""
     G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (3)
+    lens, flat = [len(g) for g in G], np.concatenate(G)
 
     def error(sigma):
-        V = baseline(G, *kernel_features(kernel, sigma, [len(g) for g in G], groups, dists), len(G))
-        return np.mean((np.concatenate(G) - np.concatenate(V)) ** 2)
+        V = baseline(G, *kernel_features(kernel, sigma, lens, groups, dists), len(G))
+        return np.mean((flat - np.concatenate(V)) ** 2)
     return min(SIGMA_GRID, key=error)
 
 
@@ -2869,24 +2870,25 @@ def kernel_analysis(buf, sigma):
     kernels = [("timestep", s) for s in SIGMA_GRID[:-1]] + [
         ("constant", 0), ("trajectory", 0), ("distance", sigma)]
     lens = [len(b["actions"]) for b in buf]
+    # f and K depend on the kernel alone, not on the reward or gamma: tabulated once
+    features = {kernel_name(*k): kernel_features(*k, lens, [b["seed"] for b in buf],
+                                                 [b["dist"] for b in buf]) for k in kernels}
     far = np.array([horizon_bin(b["oracle"]) == ">200" for b in buf])
     figures, fig5 = {}, {}
     for reward in ("dense", "sparse"):
         rewards = [b["rewards"] if reward == "dense" else outcome_rewards(b) for b in buf]
         for gamma in KERNEL_GAMMAS:
             G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]   # Eq. (3)
-            for kernel, s in kernels:
-                feat, K = kernel_features(kernel, s, lens, [b["seed"] for b in buf],
-                                          [b["dist"] for b in buf])
+            for name, (feat, K) in features.items():
                 V = baseline(G, feat, K, len(G))                                      # Eq. (4)
                 for part, pick in zip(HORIZONS, (np.ones_like(far), ~far, far)):
                     g, v = [x for x, p in zip(G, pick) if p], [x for x, p in zip(V, pick) if p]
-                    err = np.abs(np.concatenate(g) - np.concatenate(v)).mean() if g else np.nan
+                    err = value_error(g, v)["all"].mean() if g else np.nan
                     r2 = r_squared(g, v) if g else np.nan
-                    figures[reward, gamma, kernel_name(kernel, s), part] = float(err), r2
+                    figures[reward, gamma, name, part] = float(err), r2
                 if reward == "dense" and gamma == 0.95:
-                    fig5[kernel_name(kernel, s)] = G, V
-    return [kernel_name(*k) for k in kernels], figures, fig5
+                    fig5[name] = G, V
+    return list(features), figures, fig5
 
 
 def by_step(xs, k=10, least=16):
