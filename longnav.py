@@ -2497,16 +2497,20 @@ def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
 # One evaluation's SR moves with its sampling seed, one RL run's more with its training seed: a
 # checkpoint is scored over evaluation seeds 0..N-1, and each RL row of the paper's table is
 # trained over several training seeds, all from the one SFT checkpoint.
-# The RL rows, (kernel, reward): the headline's two first (sigma = 30 and sigma = inf).
+# The RL rows, (kernel, reward), trained in pairs, each pair over every training seed before the
+# next: the headline (sigma = 30, sigma = inf), then REINFORCE++ and the mechanism row (sparse
+# distance: the baseline that predicts most of a sparse return), then Tab. Feature's two.
 TABLE_RUNS = (("timestep", "dense"), ("constant", "dense"), ("constant", "sparse"),
-              ("trajectory", "dense"), ("distance", "dense"))
+              ("distance", "sparse"), ("trajectory", "dense"), ("distance", "dense"))
 # The paired comparisons of the paper's claims: RL beats imitation, sparse RL does not, dense
-# rewards beat sparse ones, and the timestep kernel beats sigma = inf, per-traj and distance.
+# rewards beat sparse ones, the timestep kernel beats sigma = inf, per-traj and distance, and a
+# baseline that predicts more of the return makes a better policy (sparse distance, REINFORCE++).
 TABLE_PAIRS = ((("timestep", "dense"), "SFT"), (("constant", "sparse"), "SFT"),
                (("constant", "dense"), ("constant", "sparse")),
                (("timestep", "dense"), ("constant", "dense")),
                (("timestep", "dense"), ("trajectory", "dense")),
-               (("timestep", "dense"), ("distance", "dense")))
+               (("timestep", "dense"), ("distance", "dense")),
+               (("distance", "sparse"), ("constant", "sparse")))
 VE_RANGES = ("all", "t<200", "t>=200")  # the steps Tab. Horizon averages the value error over
 # Options that say how a run runs, not what it trains (sampling is keyed by episode, and the ranks'
 # summed gradients are one process's).
@@ -2805,8 +2809,8 @@ def stage_table(cfg, device):
         save_atomic(path, lambda f: f.write(md.encode()))
         return rows, paired, md
     rows, paired, md = write()
-    head, rest = TABLE_RUNS[:2], TABLE_RUNS[2:]  # the headline's rows get their seeds first
-    runs = [(r, k) for group in (head, rest) for k in range(cfg.train_seeds) for r in group]
+    pairs = [TABLE_RUNS[i:i + 2] for i in range(0, len(TABLE_RUNS), 2)]
+    runs = [(r, k) for pair in pairs for k in range(cfg.train_seeds) for r in pair]
     for i, ((kernel, reward), k) in enumerate(runs):
         c = dataclasses.replace(cfg, stage="rl", seed=k, kernel=kernel, reward=reward)
         stem = os.path.join(cfg.out, run_name(c))
