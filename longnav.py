@@ -13,9 +13,9 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
     python longnav.py --stage table   # the paper's Table IV: every RL row over training seeds
     python longnav.py --stage show    # pictures: the walks of demonstrator and policy, curves
     python longnav.py --stage kernels # what each kernel's baseline predicts of the returns
-    python longnav.py --stage bench   # env steps/s, KV-cache latency, pruning table
-    torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft, rl, eval and
-                                                        # table use every core by default: --ranks)
+    python longnav.py --stage bench   # env steps/s, KV-cache latency, tokens pruning keeps
+    torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft, rl, eval, table
+                                        # and kernels start min(cores, 4, --batch) ranks: --ranks)
 
 Reading guide. The method comes first, in the paper's order; a reader who stops at Appendix A has
 read all of it. A line implementing the paper's equation n ends in "# Eq. (n)", the equation
@@ -56,11 +56,13 @@ import functools
 import hashlib
 import inspect
 import json
+import logging
 import math
 import os
 import signal
 import struct
 import sys
+import textwrap
 import time
 import zlib
 from collections import deque
@@ -74,6 +76,8 @@ import torch
 import torch.distributed as tdist
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.distributed.elastic.multiprocessing import SignalException
+from torch.distributed.elastic.multiprocessing.errors import ChildFailedError, record
 
 # ============================================================================ config
 STAGES = ("show", "bench", "sft", "rl", "eval", "table", "kernels")
@@ -81,79 +85,93 @@ KERNELS = ("constant", "trajectory", "timestep", "distance")
 GAUSSIAN = ("timestep", "distance")  # the kernels --sigma shapes (Eq. 9)
 
 
-def _opt(default, help, choices=None, lo=None, hi=None, parse=None):
-    return field(default=default, metadata=dict(help=help, choices=choices, lo=lo, hi=hi,
-                                                parse=parse or type(default)))
+TRAINERS = ("sft", "rl", "eval", "table", "kernels")  # the stages that start one rank per core
+
+
+def _opt(default, help, stages=STAGES, choices=None, lo=None, hi=None, parse=None):
+    """A Config field: its default, its --help line, the stages that read it, its checks."""
+    return field(default=default, metadata=dict(help=help, stages=stages, choices=choices, lo=lo,
+                                                hi=hi, parse=parse or type(default)))
 
 
 def bandwidth(text):
     """--sigma's value: a number of steps, or auto (chosen on the buffer at each update)."""
+    if text == "inf":
+        raise argparse.ArgumentTypeError("sigma = inf is the constant kernel: --kernel constant")
     return text if text == "auto" else float(text)
+
+
+SFT, RL = ("sft",), ("rl", "table")  # the stages of imitation's options, and of RL's
 
 
 @dataclass
 class Config:
-    stage: str = _opt("sft", "what to run", STAGES)
+    """Every option of every stage, each with the stages that read it (--stage X --help)."""
+    stage: str = _opt("sft", "what to run", choices=STAGES)
     out: str = _opt("runs", "run folder: demos, checkpoints, metrics, pictures")
-    seed: int = _opt(0, "seed of an sft or rl run (its data, weights, draws and evaluation); "
-                        "table: of the bootstrap (its runs take training seeds 0..K-1); show: "
-                        "the episode to draw", lo=0)
-    device: str = _opt("auto", "auto (CUDA when present), cpu or cuda", ("auto", "cpu", "cuda"))
-    delta: float = _opt(0.995, "pruning threshold: a visual token is kept if max cosine < delta "
-                               "(1 keeps all)", lo=0.0, hi=1.0)
+    seed: int = _opt(0, "an sft or rl run's seed (data, weights, draws, evaluation); table: the "
+                        "bootstrap's (runs take training seeds 0..K-1); show: the episode", lo=0)
+    device: str = _opt("auto", "auto (CUDA when present), cpu or cuda",
+                       choices=("auto", "cpu", "cuda"))
+    delta: float = _opt(0.995, "pruning: a visual token is kept if its max cosine < delta (1: all)",
+                        lo=0.0, hi=1.0)
     eval_episodes: int = _opt(200, "held-out evaluation episodes (the paper's ablations use 200)",
-                              lo=1)
+                              ("sft", "rl", "eval", "table"), lo=1)
     # perception pretraining: the frozen vision encoder E
-    views: int = _opt(40_000, "random training-house views the encoder is pretrained on (100 a "
-                              "house: rounded up to a multiple of 100)", lo=1)
-    pretrain_steps: int = _opt(1500, "encoder pretraining steps of 256 views", lo=1)
-    # imitation warm-up (Section IV-C, appendix "SFT")
-    demos: int = _opt(1000, "demonstrations generated on training houses", lo=1)
-    sft_steps: int = _opt(6000, "imitation gradient steps", lo=1)
-    batch: int = _opt(4, "trajectories per imitation step (imitation is compute-bound: small "
-                         "batches, many steps)", lo=1)
-    lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", lo=0.0)
-    sampling: str = _opt("uniform", "demo sampling: uniform over lengths 0-400 (the paper's cure "
-                                    "for stop bias) or random", ("uniform", "random"))
-    # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
-    episodes: int = _opt(4000, "RL training rollouts (the paper's budget), rounded down to "
-                               "updates of 16", lo=16)
-    kernel: str = _opt("timestep", "HAPO kernel: constant (sigma=inf), trajectory (the other "
-                                   "rollouts of the same house), timestep (steps taken) or "
-                                   "distance (steps still to walk: the goal's geodesic distance "
-                                   "/ 0.25 m)", KERNELS)
-    sigma: float | str = _opt(30.0, "bandwidth of the timestep and distance kernels, in steps (Eq. "
-                                    "9), or auto: at each update the one of 1, 3, 10, 30, 100, "
-                                    "300, inf whose leave-one-out baseline errs least on the "
-                                    "buffer; kernels: the distance baseline's", lo=1e-3, hi=1e6,
-                              parse=bandwidth)
-    gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", lo=0.0, hi=1.0)
-    group_size: int = _opt(4, "rollouts of each training house, every row (the trajectory "
-                              "kernel's group); it divides an update's 16", (1, 2, 4, 8, 16))
-    reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success "
-                                "(REINFORCE++ row)", ("dense", "sparse"))
-    rl_lr: float = _opt(1e-4, "RL learning rate", lo=0.0)
-    ppo_epochs: int = _opt(1, "passes over each batch of 16 new trajectories", lo=1)
-    eval_every: int = _opt(0, "RL updates between held-out evaluations (0: only before and after)",
-                           lo=0)
-    eval_seeds: int = _opt(3, "eval, table: evaluation sampling seeds 0..N-1 per checkpoint", lo=1)
-    eval_set: str = _opt("standard", "eval: held-out episodes 0..N-1 (standard) or the first N "
-                                     "held-out episodes beyond 200 steps from seed 100,000 (long; "
-                                     "the table scores both)", ("standard", "long"))
-    train_seeds: int = _opt(3, "table: RL runs per row, training seeds 0..K-1, one SFT start",
-                            lo=1)
-    checkpoint: str = _opt("", "eval: the checkpoint (default: the newest RL one in --out, else "
-                               "sft.pt); kernels: its rollouts (default: sft.pt)")
-    ranks: int = _opt(0, "processes for sft, rl, eval, table and kernels (torch.distributed "
-                         "data parallel): 0 = one per core, at most 4 (one per GPU on CUDA); 1 = "
-                         "a single process", lo=0, hi=4)
-    # model (defaults sized for a CPU)
-    d_model: int = _opt(64, "transformer width", lo=8)
-    layers: int = _opt(2, "transformer blocks", lo=1)
-    heads: int = _opt(2, "attention heads (CPU flash attention is slow at heads 16 wide: 32 pays)",
+    views: int = _opt(40_000, "training-house views E is pretrained on (rounded up to 100s)", SFT,
                       lo=1)
-    strips: int = _opt(4, "visual tokens per frame: the frame cut into this many column strips",
-                       lo=1)
+    pretrain_steps: int = _opt(1500, "encoder pretraining steps of 256 views", SFT, lo=1)
+    # imitation warm-up (Section IV-C, appendix "SFT")
+    demos: int = _opt(1000, "demonstrations generated on training houses", SFT, lo=1)
+    sft_steps: int = _opt(6000, "imitation gradient steps", SFT, lo=1)
+    batch: int = _opt(4, "trajectories per imitation step (compute-bound: small batches, many "
+                         "steps)", SFT, lo=1)
+    lr: float = _opt(2e-3, "imitation learning rate (linear decay to 0)", SFT, lo=0.0)
+    sampling: str = _opt("uniform", "demonstrations drawn uniformly over lengths 0-400 (the "
+                                    "paper's cure for stop bias) or at random", SFT,
+                         ("uniform", "random"))
+    # HAPO (Sections III-C, IV-B, IV-C, appendix "RL")
+    episodes: int = _opt(4000, "RL training rollouts (the paper's budget), in updates of 16", RL,
+                         lo=16)
+    kernel: str = _opt("timestep", "HAPO's kernel: constant (sigma=inf), trajectory (the other "
+                                   "rollouts of the same episode), timestep (steps taken) or "
+                                   "distance (steps still to walk: geodesic / 0.25 m)", ("rl",),
+                       KERNELS)
+    sigma: float | str = _opt(30.0, "the timestep and distance kernels' bandwidth in steps (Eq. "
+                                    "9), or auto: each update, the one of 1, 3, 10, 30, 100, 300, "
+                                    "inf whose leave-one-out baseline errs least on the buffer; "
+                                    "kernels: the distance baseline's", RL + ("kernels",),
+                              lo=1e-3, hi=1e6, parse=bandwidth)
+    gamma: float = _opt(0.95, "discount of the returns G (Eq. 3)", RL, lo=0.0, hi=1.0)
+    group_size: int = _opt(4, "rollouts of each training episode, every row (the trajectory "
+                              "kernel's group); it divides 16", RL + ("kernels",),
+                           (1, 2, 4, 8, 16))
+    reward: str = _opt("dense", "dense: the paper's shaped reward; sparse: 1/0 success "
+                                "(REINFORCE++)", ("rl",), ("dense", "sparse"))
+    rl_lr: float = _opt(1e-4, "RL learning rate", RL, lo=0.0)
+    ppo_epochs: int = _opt(1, "passes over each batch of 16 new trajectories", RL, lo=1)
+    eval_every: int = _opt(0, "updates between held-out evaluations (0: before and after)", RL,
+                           lo=0)
+    eval_seeds: int = _opt(3, "evaluation sampling seeds 0..N-1 per checkpoint", ("eval", "table"),
+                           lo=1)
+    eval_set: str = _opt("standard", "held-out episodes 0..N-1 (standard) or the first N beyond "
+                                     "200 steps from seed 100,000 (long; the table scores both)",
+                         ("eval",), ("standard", "long"))
+    train_seeds: int = _opt(3, "RL runs per row, training seeds 0..K-1, all from one sft.pt "
+                               "(the table sets each run's --kernel, --reward and --seed)",
+                            ("table",), lo=1)
+    checkpoint: str = _opt("", "eval: the checkpoint (when not given: the newest RL one in --out, "
+                               "else sft.pt); kernels: whose rollouts (sft.pt)",
+                         ("eval", "kernels"))
+    ranks: int = _opt(0, "processes (torch.distributed data parallel): 0 = one per core, at most "
+                         "4 (one per GPU on CUDA); 1 = a single process", TRAINERS, lo=0, hi=4)
+    # model (defaults sized for a CPU; bench times an untrained one where --out has no sft.pt)
+    d_model: int = _opt(64, "transformer width", SFT + ("bench",), lo=8)
+    layers: int = _opt(2, "transformer blocks", SFT + ("bench",), lo=1)
+    heads: int = _opt(2, "attention heads (CPU flash attention is slow at heads 16 wide)",
+                      SFT + ("bench",), lo=1)
+    strips: int = _opt(4, "visual tokens a frame: the frame cut into this many column strips",
+                       SFT + ("bench",), lo=1)
 
 
 # ============================================================================ 1. the task
@@ -167,8 +185,7 @@ SUCCESS_M = 1.0                              # success: STOP this near the targe
 EVAL_STEPS, RL_STEPS = 500, 350              # step budgets: evaluation, RL training
 SLACK, SPL_BONUS = 0.01, 2.5                 # dense reward: cost per step, final bonus x SPL
 CATEGORIES = ("bed", "sofa", "tv_monitor", "plant", "chair", "toilet")  # the paper's six (HM3D)
-TRAIN_SEEDS, EVAL_SEEDS, CHECK_SEEDS = 1_000_000, 0, 500_000  # episode seeds: training from 10^6
-#                            up, evaluation from 0 up, the SFT instruction check from 500,000
+TRAIN_SEEDS, EVAL_SEEDS, CHECK_SEEDS = 1_000_000, 0, 500_000  # first training, held-out, check seed
 
 
 class NavEnv:
@@ -262,10 +279,10 @@ def summarize(episodes):
 # ============================================================================ 2. the rollout
 # Sec. IV-A. Each step: the frame v_t through the frozen encoder E (Eq. 5), pruning of its tokens
 # against the history (Eq. 6), the state s_t (Eq. 7) fed to the multi-turn policy, whose KV cache
-# holds every earlier step (Eq. 2), and a_t sampled from pi (Eq. 8). As the paper's VLM brings a
-# pretrained vision tower, frozen while the language model learns to act, E is pretrained on the
-# camera's free labels (Appendix A: pretrain_encoder) and then frozen: a frame's features are
-# computed once, for pruning (Eq. 6), the policy and PPO.
+# holds every earlier step (Eq. 2), and a_t sampled from pi (Eq. 8); Policy.conversation, the
+# policy's plain form, is the way in. E stands for the VLM's pretrained vision tower, frozen while
+# its language model learns to act: pretrained on the camera's free labels (Appendix A) and
+# frozen, a frame's features are computed once, for pruning (Eq. 6), the policy and PPO.
 FEAT = 64                         # width of one visual feature x_t (per strip)
 START = len(ACTIONS)              # the "previous action" token of the first step
 
@@ -458,8 +475,7 @@ class Policy(nn.Module):
         super().__init__()
         self.dims = dict(d_model=d_model, layers=layers, heads=heads, strips=strips)
         self.P = strips
-        self.slot_act = strips           # slots: the strips 0..P-1, then e, then I
-        self.slot_instr = strips + 1
+        self.slot_act, self.slot_instr = strips, strips + 1  # slots: strips 0..P-1, then e, I
         self.encoder = Encoder(strips).requires_grad_(False)             # E, pretrained and frozen
         self.proj = nn.Sequential(nn.Linear(FEAT, d_model), nn.GELU(),
                                   nn.Linear(d_model, d_model))           # as a VLM's merger
@@ -610,9 +626,9 @@ def sample(p, u):
 def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=None):
     """Batched multi-turn rollout: up to `rows` episodes step together, one forward per step; a
     finished row takes the next seed. Each episode draws from its own generator, seeded by its
-    key, so what it does never depends on the rows or the rank it ran beside. Returns one dict per
-    seed: actions, log-probs, rewards, success, SPL, ...; with record, also the features and masks
-    that make PPO's one-pass recomputation exact without re-encoding a pixel."""
+    key: its draws never depend on the rows or rank beside it (its logits do, in the last bits).
+    Returns one dict per seed: actions, log-probs, rewards, success, SPL, ...; with record, also
+    the features and masks that make PPO's one-pass recomputation exact without re-encoding."""
     policy.eval()
     dev = policy.device
     B = min(rows, len(seeds))
@@ -643,14 +659,17 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
     done = 0
     while any(c is not None for c in cur):
         live = torch.tensor([c is not None for c in cur], device=dev)
+        # x_t = E(v_t): the frame's visual features
         x = policy.encode(frames)                                                    # Eq. (5)
+        # m_t,p = 1 iff max over the kept history of cos(x_t,p, x_t',p') < delta
         keep = pruner(x, live)                                                       # Eq. (6)
+        # pi(a_t | s_<=t): the conversation so far, its earlier turns in the KV cache
         logits = policy.step(cache, x, prev, t, keep, cat, live)                    # Eq. (2)
         logp = F.log_softmax(logits.float(), -1).cpu()
         if record:  # to the host once per step, not once per row
-            x = x.cpu().numpy()
-            keep = keep.cpu().numpy()
+            x, keep = x.cpu().numpy(), keep.cpu().numpy()
         u = np.array([c["rng"].random() if c else 0.0 for c in cur])  # the episode's own draw
+        # a_t ~ pi(. | s_t): the first action whose cumulative probability passes u
         a = sample(logp.exp().numpy(), u)                                            # Eq. (8)
         going = []  # the rows whose episodes go on: their next frames, in one render
         for r, c in enumerate(cur):
@@ -687,7 +706,8 @@ def rollout(policy, seeds, keys, max_steps, delta, rows=16, record=False, label=
 # Sec. III-C, IV-B: critic-free advantages A = G - V, V a leave-one-out kernel regression of the
 # returns over the rollout buffer, whose kernel says which steps are alike.
 def discounted_returns(r, gamma):
-    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 3), by the recursion G_t = r_t + gamma G_{t+1}."""
+    """G_t = sum_{t' >= t} gamma^(t'-t) r_t' (Eq. 3), by the recursion G_t = r_t + gamma G_{t+1}.
+    r_t' is the reward of step t' (the paper writes r_t inside the sum, meaning the same)."""
     G = np.zeros(len(r))
     acc = 0.0
     for t in range(len(r) - 1, -1, -1):
@@ -789,8 +809,8 @@ SIGMA_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, math.inf)
 
 def auto_sigma(rewards, groups, kernel, gamma, dists=None):
     """The grid's sigma whose leave-one-out baseline (Eq. 4) over the whole buffer errs least,
-    squared (the first of equals). V_t^i leaves trajectory i out (not its house's other rollouts),
-    so the error is held out: cross-validation at no extra rollout. Sigma = inf: constant."""
+    squared (the first of equals). V_t^i leaves trajectory i out but not its house's other
+    rollouts: cross-validation at no extra rollout, optimistic for a narrow sigma. Inf: constant."""
     G = [discounted_returns(np.asarray(r, float), gamma) for r in rewards]          # Eq. (3)
     lens, flat = [len(g) for g in G], np.concatenate(G)
 
@@ -1096,11 +1116,9 @@ def rl_update(policy, ref, opt, cfg, buffer, u, rng, gen):
             tr["rewards"] = outcome_rewards(tr)
         buffer.append((tr["rewards"], tr["seed"], tr["dist"]))
     rewards, groups, dists = zip(*buffer)
-    # the REINFORCE++ row (--kernel constant --reward sparse) takes REINFORCE++'s estimator
-    # exactly: one baseline, the mean return over the buffer's steps with the trajectory itself
-    # included (no leave-one-out), then the whitening, which cancels any constant baseline. Its
-    # returns take the run's gamma (the paper's 0.95; REINFORCE++'s libraries default to 1), and
-    # its objective is every row's: the KL in the loss (not in the reward), dual clip, ClipCov
+    # the REINFORCE++ row (--kernel constant --reward sparse) takes REINFORCE++'s estimator: the
+    # buffer's mean return, the trajectory itself included (no leave-one-out), then the whitening;
+    # gamma is the run's (its libraries': 1), the objective every row's (KL in the loss, clips)
     loo = not (cfg.kernel == "constant" and cfg.reward == "sparse")
     auto = cfg.sigma == "auto"  # sigma chosen on the buffer the advantages regress over
     sigma = auto_sigma(rewards, groups, cfg.kernel, cfg.gamma, dists) if auto else cfg.sigma
@@ -2030,93 +2048,55 @@ def cores():
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def start_rank(device, r, n, url="env://"):
-    """Join the process group: gloo on CPU, nccl on CUDA (one GPU a rank); rank 0 alone prints."""
+def start_rank(device, r, n):
+    """Join the process group (gloo on CPU, nccl on CUDA: one GPU a rank) at the address torchrun
+    or launch set in the environment; rank 0 alone prints."""
     if device.type == "cuda":
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", r)) % torch.cuda.device_count())
-    backend = "nccl" if device.type == "cuda" else "gloo"
-    tdist.init_process_group(backend, init_method=url, rank=r, world_size=n)
+    tdist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=r, world_size=n)
     torch.set_num_threads(max(1, cores() // n))
     if r:
         sys.stdout = sys.stderr = open(os.devnull, "w")
 
 
-def free_port():
-    """A free localhost port below the ephemeral range: a rank retrying its connection from an
-    ephemeral port could otherwise connect to itself."""
-    import socket
-    low = 32768  # where /proc does not say (not Linux): below the usual ranges too
-    with contextlib.suppress(OSError, ValueError, IndexError):
-        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
-            low = int(f.read().split()[0])
-    for port in np.random.default_rng().permutation(np.arange(max(1024, low - 8192), low)):
-        with socket.socket() as s, contextlib.suppress(OSError):
-            s.bind(("127.0.0.1", int(port)))
-            return int(port)
-    sys.exit("error: no free port on localhost for the ranks' rendezvous")
-
-
-def _rank_main(r, n, port, device, fn, args, q):
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches a rank once, from launch, as
-    signal.signal(signal.SIGTERM, _interrupt)      # SIGTERM
-    quiet_swallowed_interrupts()
-    try:
-        start_rank(device, r, n, f"tcp://127.0.0.1:{port}")
-        q.put((r, True, fn(*args)))
-    except SystemExit as e:        # the code's own one-line error, or an interrupted run's notice
-        code = e.code if isinstance(e.code, str) else f"error: rank {r} exited with code {e.code}"
-        q.put((r, False, code))
-    except KeyboardInterrupt:
-        q.put((r, False, "\ninterrupted"))
-    except Exception as e:
-        last = (str(e).strip().splitlines() or [""])[-1]
-        q.put((r, False, f"error: rank {r} failed: {type(e).__name__}: {last}"))
+@record  # a rank's exception, written where launch reads it
+def _rank_main(device, fn, args):
+    signal.signal(signal.SIGINT, _interrupt)  # a Ctrl-C: save what training has (SIGTERM, which
+    quiet_swallowed_interrupts()              # the launcher sends when a rank fails: stop now)
+    start_rank(device, int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]))
+    try:  # the code's one-line error, or an interrupted run's notice: rank 0's reaches stderr
+        return fn(*args)
     finally:
-        if tdist.is_initialized():
-            tdist.destroy_process_group()
+        tdist.destroy_process_group()
 
 
 def launch(fn, n, *args, device=torch.device("cpu")):
-    """fn(*args) on n local ranks: every rank's result, or the first failure's line (exit 1).
-    Not torch.multiprocessing: it drops results, reports whole tracebacks and bounds no rank's
-    saving on Ctrl-C (here passed on once as SIGTERM, 30 s to save, then killed)."""
-    import multiprocessing
-    port = free_port()
-    ctx = multiprocessing.get_context("spawn")
-    q = ctx.SimpleQueue()
-    procs = [ctx.Process(target=_rank_main, args=(r, n, port, device, fn, args, q))
-             for r in range(n)]
-    for p in procs:
-        p.start()
-    done = {}  # rank: (ok, its result or its one-line error); each rank sends one
-
-    def failures():  # in the order they came: the first is the cause, the rest its echoes
-        while not q.empty():
-            r, ok, value = q.get()
-            done[r] = (ok, value)
-        return [(r, v) for r, (ok, v) in done.items() if not ok]
-    failed = []
+    """fn(*args) on n local ranks, started by torch's elastic launcher (what torchrun runs): every
+    rank's result, or one line for the first failure (exit 1). A failed rank stops the others at
+    once (SIGTERM: no half-trained checkpoint); Ctrl-C reaches each rank as SIGINT, 30 s to save."""
+    from torch.distributed.launcher.api import LaunchConfig, elastic_launch
+    for name in ("torch.distributed.elastic", "torch.multiprocessing"):  # our line, not its logs
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+    config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=n, rdzv_backend="c10d",
+                          rdzv_endpoint="127.0.0.1:0", max_restarts=0, run_id="longnav",
+                          signals_to_handle="SIGINT", monitor_interval=0.05)
+    if signal.getsignal(signal.SIGTERM) is _interrupt:  # as a program: SIGTERM saves as Ctrl-C
+        signal.signal(signal.SIGTERM, lambda *_: os.kill(os.getpid(), signal.SIGINT))
     try:
-        while len(done) < n and not failed:
-            failed = failures()
-            dead = [r for r, p in enumerate(procs) if p.exitcode not in (None, 0) and r not in done]
-            if dead and q.empty() and not failed:  # killed without a word (out of memory, a signal)
-                code = procs[dead[0]].exitcode
-                failed = [(dead[0], f"error: rank {dead[0]} died (exit code {code})")]
-            time.sleep(0.02)
-    except KeyboardInterrupt:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.join(30)
-        failed = sorted(failures()) or [(0, "\ninterrupted")]  # rank 0's notice: it saved
-    for p in procs:  # after a failure the rest stop at once: checkpoints are whole or not written
-        if failed:
-            p.kill()
-        p.join()
-    if failed:
-        sys.exit(failed[0][1])
-    return [done[r][1] for r in range(n)]
+        done = elastic_launch(config, _rank_main)(device, fn, args)
+    except SignalException:
+        sys.exit(1)  # rank 0 has said where it saved
+    except ChildFailedError as e:
+        raised = {r: f.message for r, f in e.failures.items() if isinstance(f.message, dict)}
+        if raised:  # an exception: the rank that raised first, and its message's last line
+            r = min(raised, key=lambda r: e.failures[r].timestamp)
+            kind, _, text = raised[r]["message"].partition(": ")
+            last = (text.strip().splitlines() or [""])[-1]
+            sys.exit(f"error: rank {r} failed: {kind}: {last}")
+        r, f = min(e.failures.items())
+        sys.exit(1 if r == 0 and f.exitcode == 1 else f"error: rank {r} died (exit code "
+                                                      f"{f.exitcode})")
+    return [done[r] for r in range(n)]
 
 
 # ---------------------------------------------------------------- caches and checkpoints
@@ -2380,7 +2360,8 @@ def report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, 
 
 
 def value_error(G, V):
-    """The paper's VE (Tab. Horizon): |G - V| at every step, overall and split at t = 200."""
+    """The paper's VE (Tab. Horizon): |G - V| at every step, overall and split at t = 200, a
+    per-step stand-in for the paper's bins of episodes by oracle horizon (the kernels stage's)."""
     err = np.abs(np.concatenate(G) - np.concatenate(V))
     t = np.concatenate([np.arange(len(g)) for g in G])
     return {"all": err, "t<200": err[t < 200], "t>=200": err[t >= 200]}
@@ -2511,7 +2492,7 @@ TABLE_PAIRS = ((("timestep", "dense"), "SFT"), (("constant", "sparse"), "SFT"),
                (("timestep", "dense"), ("trajectory", "dense")),
                (("timestep", "dense"), ("distance", "dense")),
                (("distance", "sparse"), ("constant", "sparse")))
-VE_RANGES = ("all", "t<200", "t>=200")  # the steps Tab. Horizon averages the value error over
+VE_RANGES = ("all", "t<200", "t>=200")  # the steps an RL run averages VE over (value_error)
 # Options that say how a run runs, not what it trains (sampling is keyed by episode, and the ranks'
 # summed gradients are one process's).
 NOT_TRAINING = ("stage", "out", "device", "ranks", "eval_episodes", "eval_every", "checkpoint",
@@ -2629,7 +2610,7 @@ def stage_eval(cfg, device):
 
 def overwrite_note(path, cfg, stage):
     """One line before a stage overwrites a checkpoint that was trained with other options."""
-    names = ("seed", "delta") + STAGE_OPTIONS[stage][1]
+    names = [f.name for f in dataclasses.fields(Config) if stage in f.metadata["stages"]]
     with contextlib.suppress(Exception):  # absent, torn or foreign: nothing to say
         theirs = torch.load(path, map_location="cpu", weights_only=True)["config"]
         other = [n for n in names if n not in NOT_TRAINING and theirs[n] != getattr(cfg, n)]
@@ -2674,86 +2655,70 @@ def paired_difference(a, b, rng, n=2000):
     return float(d.mean()), float(lo), float(hi)
 
 
-def table_markdown(rows, paired, cfg):
-    """The paper's multi-turn table, the paired differences and Tab. Horizon, as Markdown."""
+def table_report(records, summaries, cfg, long):
+    """Table IV in one pass over the records: each row over its runs (one run: over its evaluation
+    seeds) on both sets; TABLE_PAIRS' differences over the training seeds both rows have (SFT:
+    every run's), beyond 200 steps on the long-horizon set; Tab. Horizon and Tab. Feature from the
+    RL runs' summary lines. Returns the rows, the pairs and the Markdown."""
     def md(*cells):
         return "| " + " | ".join(map(str, cells)) + " |"
 
-    def cells(m, s):  # SR and SPL, mean ± standard deviation
-        return [f"{m[k]:.1f} ± {s[k]:.1f}" for k in ("sr", "spl")]
-    head = ("row", "runs", "± over", "SR", "SPL", "<50 SR / SPL", "50-200 SR / SPL",
-            ">200 SR / SPL", "long set SR / SPL", "run min")
-    lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}; the "
-             f"long set: {cfg.eval_episodes} held-out episodes beyond 200 steps from "
-             f"{LONG_SEEDS}), evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± "
-             f"standard deviation.", "", md(*head), md(*["---"] * len(head))]
-    for label, r in rows.items():
-        m, s = r["mean"], r["std"]
-        over = "training seeds" if r["runs"] > 1 else "evaluation seeds"
-        bins = [" / ".join(cells(m["bins"][b], s["bins"][b])) for b in BINS]
-        far = " / ".join(cells(*r["long"])) if r["long"] else "-"
-        minutes = f"{np.mean(r['seconds']) / 60:.1f}" if r["seconds"] else "-"
-        lines.append(md(label, r["runs"], over, *cells(m, s), *bins, far, minutes))
-    head = ("comparison", "paired runs", "SR", "SPL", "SR, long set")
-    lines += ["", "run min: the wall time of the row's `--stage rl` runs (their two evaluations "
-              "included), in minutes.", "",
-              "Paired differences (points; bootstrap 95 % interval over training seeds, "
-              "evaluation seeds and episodes):", "", md(*head), md(*["---"] * len(head))]
-    for name, p in paired.items():
-        lines.append(md(name, p["runs"], *(f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]"
-                                           if p[k] else "-" for k in ("sr", "spl", "sr_long"))))
-    kernels = " / ".join(kernel_name(k, cfg.sigma) for k in KERNELS)
-    head = ("row", "runs", f"all steps: {kernels}", "t < 200 (the same order)", "t >= 200",
-            "corr(G, t) / corr(G, d)")
-    lines += ["", "Tab. Horizon and Tab. Feature: the value error |G - V| of every kernel's "
-              "baseline, all computed on the row's own buffers at every update (the trained "
-              "kernel's with the run's own estimator, REINFORCE++'s without leave-one-out, the "
-              "others with HAPO's; the smallest in bold), and the returns' correlation with the "
-              "steps taken and with the goal's distance; the mean over the row's runs. Sparse "
-              "rows' returns are on another scale.", "", md(*head), md(*["---"] * len(head))]
-    for label, r in rows.items():
-        if r["value_error"] is None:  # no RL run: no buffers
-            continue
-        ve, groups = r["value_error"], []
-        for b in VE_RANGES:
-            known = [ve[k][b] for k in KERNELS if ve[k][b] is not None]
-            groups.append(" / ".join("-" if ve[k][b] is None else f"**{ve[k][b]:.3f}**"
-                                     if ve[k][b] == min(known) else f"{ve[k][b]:.3f}"
-                                     for k in KERNELS))
-        corr = " / ".join("-" if r["correlation"][f] is None else f"{r['correlation'][f]:+.3f}"
-                          for f in GAUSSIAN)
-        lines.append(md(label, r["runs"], *groups, corr))
-    return "\n".join(lines) + "\n"
-
-
-def table_figures(records, summaries, cfg, long):
-    """Each row's figures over its runs (one run: over its evaluation seeds) and summary lines,
-    and TABLE_PAIRS' differences over the training seeds both rows have (SFT: every run's); beyond
-    200 steps from the long-horizon set's records (long: a row's, as records)."""
-    def mean_known(xs):
-        known = [x for x in xs if x is not None]
-        return float(np.mean(known)) if known else None
+    def pm(m, s):  # SR and SPL, mean ± standard deviation
+        return " / ".join(f"{m[k]:.1f} ± {s[k]:.1f}" for k in ("sr", "spl"))
 
     def spread(recs):  # over runs; one run: over its evaluation seeds
         return mean_and_std([r["mean"] for r in recs]) if len(recs) > 1 else (
             recs[0]["mean"], recs[0]["std"])
+
+    def known(xs):
+        xs = [x for x in xs if x is not None]
+        return float(np.mean(xs)) if xs else None
+    head = ("row", "runs", "± over", "SR / SPL", "<50", "50-200", ">200", "long set", "run min")
+    lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}; the "
+             f"long set: {cfg.eval_episodes} held-out episodes beyond 200 steps from "
+             f"{LONG_SEEDS}), evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± "
+             f"standard deviation; run min: the wall time of a row's `--stage rl` runs (their "
+             f"two evaluations included).", "", md(*head), md(*["---"] * len(head))]
+    kernels = " / ".join(kernel_name(k, cfg.sigma) for k in KERNELS)
+    horizon = ["", "Tab. Horizon and Tab. Feature: the value error |G - V| of every kernel's "
+               "baseline, all computed on the row's own buffers at every update (the trained "
+               "kernel's with the run's own estimator, the others with HAPO's leave-one-out; the "
+               "smallest in bold), and the returns' correlation with the steps taken and with the "
+               "goal's distance; the mean over the row's runs. Sparse rows' returns are on another "
+               "scale.", "", md("row", "runs", f"all steps: {kernels}", "t < 200 (the same order)",
+                                "t >= 200", "corr(G, t) / corr(G, d)"), md(*["---"] * 6)]
     rows = {}
     for label, recs in records.items():
-        mean, std = spread(recs)
-        done = [x for x in summaries.get(label, []) if x is not None]
-        ve = corr = None
-        if label in summaries:  # an RL row (not No Training, SFT)
-            ve = {k: {b: mean_known([x["value_error_by_kernel"][k][b] for x in done])
-                      for b in VE_RANGES} for k in KERNELS}
-            corr = {f: mean_known([x["return_correlation"][f] for x in done]) for f in GAUSSIAN}
-        rows[label] = dict(mean=mean, std=std, runs=len(recs), seconds=[x["seconds"] for x in done],
-                           value_error=ve, correlation=corr,
-                           long=spread(long[label]) if long.get(label) else None)
+        (m, s), done = spread(recs), [x for x in summaries.get(label, []) if x is not None]
+        r = rows[label] = dict(mean=m, std=s, runs=len(recs), seconds=[x["seconds"] for x in done],
+                               long=spread(long[label]) if long.get(label) else None,
+                               value_error=None, correlation=None)
+        minutes = f"{np.mean(r['seconds']) / 60:.1f}" if done else "-"
+        lines.append(md(label, len(recs), "training seeds" if len(recs) > 1 else
+                        "evaluation seeds", pm(m, s), *(pm(m["bins"][b], s["bins"][b])
+                                                         for b in BINS),
+                        pm(*r["long"]) if r["long"] else "-", minutes))
+        if label not in summaries:  # No Training, SFT: no buffers
+            continue
+        ve = r["value_error"] = {k: {b: known([x["value_error_by_kernel"][k][b] for x in done])
+                                     for b in VE_RANGES} for k in KERNELS}
+        corr = r["correlation"] = {f: known([x["return_correlation"][f] for x in done])
+                                   for f in GAUSSIAN}
+        cells = []
+        for b in VE_RANGES:
+            least = min([ve[k][b] for k in KERNELS if ve[k][b] is not None], default=None)
+            cells.append(" / ".join("-" if ve[k][b] is None else f"**{ve[k][b]:.3f}**"
+                                    if ve[k][b] == least else f"{ve[k][b]:.3f}" for k in KERNELS))
+        horizon.append(md(label, len(recs), *cells, " / ".join(
+            "-" if corr[f] is None else f"{corr[f]:+.3f}" for f in GAUSSIAN)))
 
     def name(row):
         return row if row == "SFT" else row_label(
             dataclasses.replace(cfg, kernel=row[0], reward=row[1]))
     paired = {}
+    lines += ["", "Paired differences (points; bootstrap 95 % interval over training seeds, "
+              "evaluation seeds and episodes):", "",
+              md("comparison", "paired runs", "SR", "SPL", "SR, long set"), md(*["---"] * 5)]
     for a, b in TABLE_PAIRS:
         ours, theirs = (records.get(name(r), []) for r in (a, b))
         ours_far, theirs_far = (long.get(name(r), []) for r in (a, b))
@@ -2768,14 +2733,14 @@ def table_figures(records, summaries, cfg, long):
         p = paired[comparison] = dict(runs=n)
         for key, column, pair in (("sr", "success", (ours, theirs)), ("spl", "spl", (ours, theirs)),
                                   ("sr_long", "success", (ours_far, theirs_far))):
-            if min(map(len, pair)) < n:  # a row not scored on the long-horizon set
-                p[key] = None
-                continue
-            # (runs, evaluation seeds, episodes) of each row
-            x, y = (np.array([[ep[column] for ep in r["per_episode"]] for r in rs[:n]])
-                    for rs in pair)
-            p[key] = [100 * d for d in paired_difference(x, y, rng)]
-    return rows, paired
+            p[key] = None  # a row not scored on the long-horizon set
+            if min(map(len, pair)) >= n:  # (runs, evaluation seeds, episodes) of each row
+                x, y = (np.array([[ep[column] for ep in r["per_episode"]] for r in rs[:n]])
+                        for rs in pair)
+                p[key] = [100 * d for d in paired_difference(x, y, rng)]
+        lines.append(md(comparison, n, *(f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]"
+                                         if p[k] else "-" for k in ("sr", "spl", "sr_long"))))
+    return rows, paired, "\n".join(lines + horizon) + "\n"
 
 
 def stage_table(cfg, device):
@@ -2804,8 +2769,7 @@ def stage_table(cfg, device):
     summaries = {}  # each RL row's runs' summary lines, from their metrics files
 
     def write():
-        rows, paired = table_figures(records, summaries, cfg, long)
-        md = table_markdown(rows, paired, cfg)
+        rows, paired, md = table_report(records, summaries, cfg, long)
         save_atomic(path, lambda f: f.write(md.encode()))
         return rows, paired, md
     rows, paired, md = write()
@@ -2869,8 +2833,9 @@ def offline_buffer(policy, cfg):
 
 def kernel_analysis(buf, sigma):
     """(VE, R^2) of each baseline by (reward, gamma, baseline, horizon); and for Fig. 5 the dense
-    returns G and each baseline's V at the paper's gamma 0.95. The baselines: the timestep kernel
-    over SIGMA_GRID (sigma = inf: the constant kernel), per-traj, distance at sigma."""
+    returns G and each baseline's V at the paper's gamma 0.95. The baselines, all leave-one-out
+    (Eq. 4): the timestep kernel over SIGMA_GRID (sigma = inf: the constant kernel, not
+    REINFORCE++'s, which keeps the trajectory itself in its mean), per-traj, distance at sigma."""
     kernels = [("timestep", s) for s in SIGMA_GRID[:-1]] + [
         ("constant", 0), ("trajectory", 0), ("distance", sigma)]
     lens = [len(b["actions"]) for b in buf]
@@ -2922,23 +2887,29 @@ def stage_kernels(cfg, device):
         figures[r, g, n, h] for h in HORIZONS)) + " |" for r, g in rows for n in names]
     md = "\n".join(md) + "\n"
     save_atomic(os.path.join(cfg.out, "kernels.md"), lambda f: f.write(md.encode()))
-    short = [n.replace("sigma=", "").replace("distance, ", "dist ").replace("per-", "")
-             for n in names]
-    heat = heat_map("r2 %: the share of var(g) each baseline predicts, all steps (blue: most, "
-                    "red: worse than a constant)", [f"{r} {g:g}" for r, g in rows], short,
-                    [[100 * figures[r, g, n, "all"][1] for n in names] for r, g in rows])
+    words = [n.replace("sigma=", "").replace("per-traj", "per-trajectory") for n in names]
+    heat = heat_map("r2 %: the share of var(g) each leave-one-out baseline predicts, all steps "
+                    "(blue: most; red: worse than the mean)", [f"{r}, {g:g}" for r, g in rows],
+                    words, [[100 * figures[r, g, n, "all"][1] for n in names] for r, g in rows],
+                    "reward, gamma", "sigma of the timestep kernel (inf: constant); the "
+                    "per-trajectory and distance kernels")
     G = fig5["sigma=30"][0]
     t = np.concatenate([np.arange(len(g)) for g in G])
     pick = np.random.default_rng(0).random(len(t)) < 0.05
-    a = plot("fig. 5a: returns g_t (5 %) and baselines v", [
-        ("g", t[pick], np.concatenate(G)[pick], 1), *((n, *by_step(fig5[n][1]), 0)
-                                                      for n in ("sigma=30", "sigma=inf"))], "t")
-    b = plot("fig. 5b: value error abs(g - v) by t", [
+    a = plot("(a) returns and two baselines", [
+        ("g_t, 5 % of steps", t[pick], np.concatenate(G)[pick], 1),
+        *((f"v_t, {n}, mean by t", *by_step(fig5[n][1]), 0) for n in ("sigma=30", "sigma=inf"))],
+        "t", "g, v")
+    # (b) falls from t = 330: the 350-step budget truncates the returns of the rollouts still going
+    b = plot("(b) value error by t", [
         (n, *by_step([np.abs(g - v) for g, v in zip(*fig5[n])]), 0)
-        for n in ("sigma=30", "sigma=inf", "per-traj", kernel_name("distance", cfg.sigma))], "t")
+        for n in ("sigma=30", "sigma=inf", "per-traj", kernel_name("distance", cfg.sigma))], "t",
+        "mean abs(g - v)")
+    fig = framed(beside(a, b), f"fig. 5: dense reward, gamma = 0.95, buffer of {len(buf)} "
+                               f"rollouts of {os.path.basename(path)}")
     pictures = {k: os.path.join(cfg.out, f"kernels-{k}.png") for k in ("heatmap", "fig5")}
     write_png(pictures["heatmap"], heat)
-    write_png(pictures["fig5"], np.concatenate([a, b], 1))
+    write_png(pictures["fig5"], fig)
     print(md + f"table: {os.path.join(cfg.out, 'kernels.md')}; pictures: "
           + ", ".join(pictures.values()))
     r2 = {f"{r} {g:g}": {n: figures[r, g, n, "all"][1] for n in names} for r, g in rows}
@@ -2960,26 +2931,40 @@ def write_png(path, img):
 
 
 def draw_map(house, path, cat, px=20):
-    """Top-down picture: rooms tinted by type, walls, objects (targets framed), the path walked
-    (dark to light), start (black disc) and end (white disc)."""
+    """Top-down picture: rooms tinted by type, walls, objects (targets ringed white in black), the
+    path walked (blue to red), start (black disc) and end (white disc), a 2 m scale bar."""
     img = np.zeros((int(house.size[1] * px), int(house.size[0] * px), 3))
     ys, xs = (np.mgrid[0:img.shape[0], 0:img.shape[1]] + 0.5) / px
     for r, t in enumerate(house.types):
         x0, y0 = (r % house.cols) * ROOM_M, (r // house.cols) * ROOM_M
         room = (xs >= x0) & (xs < x0 + ROOM_M) & (ys >= y0) & (ys < y0 + ROOM_M)
-        img[room] = 0.45 * np.array(ROOM_TYPES[t][0]) + 120
+        img[room] = tint(t)
     cats = [None] * len(house.walls) + [o.cat for o in house.objects]  # None: a wall
     for (x, y, hx, hy), r, c in zip(*house.boxes, cats):
         d = np.hypot(np.maximum(np.abs(xs - x) - hx, 0), np.maximum(np.abs(ys - y) - hy, 0)) - r
-        if c == cat:
-            img[(d <= 0.12) & (d > 0)] = 255                                      # frame targets
+        if c == cat:  # a ring that stands out whatever the target's colour and its neighbours'
+            img[(d <= 0.35) & (d > 0)] = 0
+            img[(d <= 0.25) & (d > 0)] = 255
         img[d <= 0] = 30 if c is None else OBJECTS[c][0]
     for k, (x, y) in enumerate(path):
-        g = 60 + 195 * k / max(len(path) - 1, 1)
-        img[np.hypot(xs - x, ys - y) < 0.07] = (g, 30, 255 - g)
+        img[np.hypot(xs - x, ys - y) < 0.07] = walked(k / max(len(path) - 1, 1))
     for (x, y), c in ((path[0], 0), (path[-1], 255)):
         img[np.hypot(xs - x, ys - y) < AGENT_R] = c
-    return np.clip(img[::-1], 0, 255).astype(np.uint8)                           # y up
+    img = np.clip(img[::-1], 0, 255).astype(np.uint8)                            # y up
+    img[-12:-8, 10:10 + 2 * px] = 0
+    draw_text(img, 10, img.shape[0] - 24, "2 m")
+    return img
+
+
+def tint(room_type):
+    """A room's colour on the map: its walls' colour, paler."""
+    return 0.45 * np.array(ROOM_TYPES[room_type][0]) + 120
+
+
+def walked(f):
+    """The colour of a path's point a fraction f along it: blue to red."""
+    g = 60 + 195 * f
+    return g, 30, 255 - g
 
 
 # a 3 x 5 pixel font for the plots' labels: each glyph's rows, 3 bits each, top row first
@@ -3001,16 +2986,46 @@ def draw_text(img, x, y, text, colour=(0, 0, 0), s=2):
                 img[r:r + s, c:c + s] = colour
 
 
-def plot(title, series, xlabel, w=420, h=300):
+def framed(img, title="", legend=()):
+    """Every picture's frame: img with a title above and a legend below, outside the data; legend
+    items (label, colour) as boxed swatches, wrapped at img's width."""
+    spots, x, y = [], 8, 4
+    for label, c in legend:
+        if x > 8 and x + 24 + 8 * len(label) > img.shape[1]:
+            x, y = 8, y + 16
+        spots.append((x, y, label, c))
+        x += 32 + 8 * len(label)
+    below = np.full((y + 16 if legend else 0, img.shape[1], 3), 255, np.uint8)
+    for x, y, label, c in spots:
+        below[y:y + 12, x:x + 14] = 0
+        below[y + 2:y + 10, x + 2:x + 12] = c
+        draw_text(below, x + 20, y + 1, label)
+    lines = textwrap.wrap(title, img.shape[1] // 8 - 2)
+    top = np.full((14 * len(lines) + 8 if title else 0, img.shape[1], 3), 255, np.uint8)
+    for k, line in enumerate(lines):
+        draw_text(top, 8, 6 + 14 * k, line)
+    return np.concatenate([top, img, below])
+
+
+def beside(*imgs, gap=12, bottom=False):
+    """Pictures side by side on white, gap pixels apart, top-aligned (or bottom-aligned)."""
+    h = max(i.shape[0] for i in imgs)
+    cols = [np.pad(i, ((h - i.shape[0], 0) if bottom else (0, h - i.shape[0]), (0, gap), (0, 0)),
+                   constant_values=255) for i in imgs]
+    return np.concatenate(cols, 1)[:, :-gap]
+
+
+def plot(title, series, xlabel, ylabel, w=420, h=300):
     """One panel: series of (label, xs, ys, marker), lines (marker 0) or squares of half-width
-    marker in the colour of the line before; axes spanning the data exactly, ticks at their ends
-    and middle; a legend."""
+    marker in the colour of the line before; the y axis from 0 (or the data's minimum below it) to
+    the maximum, ticks at the ends and middle; the legend below."""
     img = np.full((h, w, 3), 255, np.uint8)
-    x0, x1, y0, y1 = 56, w - 12, 30, h - 34                    # the plot box, in pixels
+    x0, x1, y0, y1 = 56, w - 12, 22, h - 34                    # the plot box, in pixels
     xs = np.concatenate([s[1] for s in series]).astype(float)
     ys = np.concatenate([s[2] for s in series]).astype(float)
     xa, xb = xs.min(), xs.max() + (xs.max() == xs.min())       # a flat range: one unit wide
-    ya, yb = ys.min(), ys.max() + (ys.max() == ys.min())
+    ya = min(ys.min(), 0.0)
+    yb = ys.max() + (ys.max() == ya)
 
     def px(x):
         return x0 + (np.asarray(x, float) - xa) / (xb - xa) * (x1 - x0)
@@ -3026,48 +3041,47 @@ def plot(title, series, xlabel, w=420, h=300):
     for v in (ya, (ya + yb) / 2, yb):
         img[int(py(v)), x0 - 5:x0] = 0
         draw_text(img, x0 - 8 - 8 * len(f"{v:.3g}"), int(py(v)) - 5, f"{v:.3g}")
-    draw_text(img, x0, 8, title)
+    draw_text(img, 8, 4, ylabel)
     draw_text(img, (x0 + x1) // 2 - 4 * len(xlabel), h - 13, xlabel)
-    lines = -1
-    for k, (label, sx, sy, marker) in enumerate(series):
+    lines, legend = -1, []
+    for label, sx, sy, marker in series:
         lines += not marker
         c = COLOURS[lines % len(COLOURS)]
         u, v = px(sx), py(sy)
-        ly = y0 + 8 + 14 * k
+        legend.append((label, c))
         if marker:
             for a, b in zip(u.astype(int), v.astype(int)):
                 img[b - marker:b + marker + 1, a - marker:a + marker + 1] = c
-            img[ly + 1:ly + 8, x0 + 11:x0 + 18] = c
         else:  # a line through the points, a dot every pixel along each segment
             n = np.maximum(np.abs(np.diff(u)), np.abs(np.diff(v))).astype(int) + 1
             a = np.concatenate([np.linspace(p, q, m) for p, q, m in zip(u[:-1], u[1:], n)] or [u])
             b = np.concatenate([np.linspace(p, q, m) for p, q, m in zip(v[:-1], v[1:], n)] or [v])
             for r in (-1, 0, 1):
                 img[np.clip(b.round().astype(int) + r, y0, y1), a.round().astype(int)] = c
-            draw_text(img, x0 + 10, ly, "-", c)
-        draw_text(img, x0 + 26, ly, label, c)
-    return img
+    return framed(img, title, legend)
 
 
-def heat_map(title, rows, cols, values, cw=64, ch=22):
+def heat_map(title, rows, cols, values, rows_name, cols_name, ch=22):
     """A grid of labelled cells, each with its value, coloured from white (0) to blue (the largest)
-    and to red at as far below 0."""
-    left, top, top_value = 16 + 8 * max(map(len, rows)), 48, max(np.max(values), 1e-9)
-    img = np.full((top + ch * len(rows) + 8, max(left + cw * len(cols), 16 + 8 * len(title)), 3),
-                  255, np.uint8)
-    draw_text(img, 8, 8, title)
+    and to red at as far below 0; rows_name over the row labels, cols_name over the columns."""
+    left, top = 16 + 8 * max(map(len, rows + [rows_name])), 40
+    top_value = max(np.max(values), 1e-9)
+    lefts = left + np.cumsum([0] + [max(56, 8 * len(c) + 8) for c in cols])
+    img = np.full((top + ch * len(rows) + 8, lefts[-1] + 8, 3), 255, np.uint8)
+    draw_text(img, 8, top - 16, rows_name)
+    draw_text(img, left, 4, cols_name)
     for j, c in enumerate(cols):
-        draw_text(img, left + cw * j + 4, top - 16, c)
+        draw_text(img, lefts[j] + 4, top - 16, c)
     for i, (r, vs) in enumerate(zip(rows, values)):
         y = top + ch * i
         draw_text(img, 8, y + 6, r)
         for j, v in enumerate(vs):
             w = float(np.clip(v / top_value, -1, 1))
-            img[y:y + ch - 2, left + cw * j:left + cw * (j + 1) - 2] = 255 - abs(w) * np.array(
+            img[y:y + ch - 2, lefts[j]:lefts[j + 1] - 2] = 255 - abs(w) * np.array(
                 (224, 136, 75) if w > 0 else (40, 200, 200))
             ink = (255,) * 3 if w > 0.6 else (0,) * 3
-            draw_text(img, left + cw * j + 6, y + 6, f"{v:.1f}", ink)
-    return img
+            draw_text(img, lefts[j] + 6, y + 6, f"{v:.1f}", ink)
+    return framed(img, title)
 
 
 def binned(xs, ys, k):
@@ -3079,51 +3093,45 @@ def binned(xs, ys, k):
 
 def learning_curves(out):
     """curves.png from the run folder's metrics: imitation loss by step; per RL run, rollout SR
-    (lines) and held-out SR (squares) by episode; each kernel's value error by update; the sigma
-    each --sigma auto run chose."""
-    def read(f):  # the file's records (none if it is absent); a line torn by a kill is skipped
-        path = os.path.join(out, f)
-        for line in open(path) if os.path.exists(path) else []:
-            with contextlib.suppress(ValueError):
-                yield json.loads(line)
-
-    def arr(recs, key):
-        return np.array([r[key] for r in recs], float)
-    panels, sr, ve, auto = [], [], [], []
-    steps = [r for r in read("sft.jsonl") if "step" in r]
-    if steps:
-        loss = binned(arr(steps, "step"), arr(steps, "loss"), 50)
-        panels.append(plot("imitation loss", [("loss", *loss, False)], "step"))
+    (lines) and held-out SR (squares) by episode; each kernel's value error by update (the
+    timestep run's buffers where there is one); the sigma each --sigma auto run chose."""
+    def read(f):  # the file's records; a line torn by a kill is skipped
+        with contextlib.suppress(OSError), open(os.path.join(out, f)) as lines:
+            for line in lines:
+                with contextlib.suppress(ValueError):
+                    yield json.loads(line)
+    sr, ve, auto = [], [], []
+    steps = np.array([(r["step"], r["loss"]) for r in read("sft.jsonl") if "step" in r], float)
+    panels = [plot("imitation (sft)", [("loss, 50-step means", *binned(*steps.T, 50), 0)], "step",
+                   "loss")] if len(steps) else []
     for f in sorted(f for f in os.listdir(out) if f.startswith("rl-") and f.endswith(".jsonl")):
-        recs = list(read(f))
-        name = f[3:-6]
+        name, recs = f[3:-6], list(read(f))
         ups = [r for r in recs if "update" in r]
-        end = [r for r in recs if r.get("stage") == "rl"]
         if not ups:
             continue
-        sr.append((name + " rollout", *binned(arr(ups, "episodes"), arr(ups, "sr"), 25), False))
-        if end:  # held-out SR before, at each --eval-every, after
-            held = [(0, end[0]["before"]["sr"])]
-            held += [(e["update"] * ROLLOUT_BATCH, e["sr"]) for e in end[0]["evals"]]
-            held += [(end[0]["episodes"], end[0]["after"]["sr"])]
-            sr.append((name + " held-out", *np.array(held).T, 3))
-        chosen = [(r["update"], math.log10(min(float(r["sigma"]), 1e3)))
-                  for r in ups if "sigma" in r]
-        if chosen:  # --sigma auto
-            auto.append((name, *np.array(chosen).T, False))
-        if not ve or name.startswith("timestep"):  # the default kernel's run, where present
-            ve_run = name
-            ve = [(k, *binned(arr(ups, "update"), [r["ve_by_kernel"][k]["all"] for r in ups], 10),
-                   False) for k in ups[0]["ve_by_kernel"]]
+        x, y = np.array([(r["episodes"], r["sr"]) for r in ups], float).T
+        sr.append((name + " rollouts", *binned(x, y, 25), 0))
+        for end in (r for r in recs if r.get("stage") == "rl"):  # held-out: before, ..., after
+            held = [(0, end["before"]["sr"])] + [(e["update"] * ROLLOUT_BATCH, e["sr"])
+                                                  for e in end["evals"]]
+            sr.append((name + " held-out", *np.array(held + [(end["episodes"],
+                                                              end["after"]["sr"])]).T, 3))
+        chosen = [(r["update"], math.log10(min(float(r["sigma"]), 1e3))) for r in ups
+                  if "sigma" in r]
+        auto += [(name, *np.array(chosen).T, 0)] if chosen else []
+        if not ve or name.startswith("timestep"):
+            ve_run, u = name, np.array([r["update"] for r in ups], float)
+            ve = [(k, *binned(u, np.array([r["ve_by_kernel"][k]["all"] for r in ups]), 10), 0)
+                  for k in ups[0]["ve_by_kernel"]]
     if sr:
-        panels += [plot("rl: success rate %", sr, "episodes"),
-                   plot(f"value error, {ve_run} buffers", ve, "update")]
+        panels += [plot("rl: success rate", sr, "training episodes", "sr %"),
+                   plot(f"rl: value error, {ve_run} buffers", ve, "update", "mean abs(g - v)")]
     if auto:
-        panels.append(plot("--sigma auto: log10 sigma (3: inf)", auto, "update"))
+        panels.append(plot("rl --sigma auto", auto, "update", "log10 sigma (3: inf)"))
     if not panels:
         return None
     path = os.path.join(out, "curves.png")
-    write_png(path, np.concatenate(panels, 1))
+    write_png(path, beside(*panels))
     return path
 
 
@@ -3154,51 +3162,50 @@ def stage_show(cfg, device):
     where there is one; what each saw; the run folder's learning curves."""
     d = demonstrate(cfg.seed)
     h, _, category, *_ = episode(cfg.seed)
-    print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house "
-          f"({', '.join(h.types)}); oracle horizon {d['oracle']} ({horizon_bin(d['oracle'])})")
-    print(f"demonstrator: {'success' if d['success'] else 'failure'} in {len(d['actions'])} "
-          f"steps, SPL {d['spl']:.2f}")
     summary = dict(seed=cfg.seed, category=category, success=d["success"],
                    steps=len(d["actions"]), spl=d["spl"], oracle_horizon=d["oracle"])
-    maps = {"demonstrator": draw_map(h, d["path"], category)}  # who walked: the map of the walk
-    views = {"views": tile(d["frames"])}  # the summary's key: the frames seen, tiled
+    walks = {"demonstrator": (d, d["path"], d["frames"], "views")}  # who: what, where, what seen
     ck = newest_checkpoint(cfg.out)
     if os.path.exists(ck):
         policy = load_checkpoint(ck, device, make_command(ck))[0]
         ep = rollout(policy, [cfg.seed], [(cfg.seed, cfg.seed)], EVAL_STEPS, cfg.delta, rows=1)[0]
-        frames, path = walk(cfg.seed, ep["actions"])
-        maps[os.path.basename(ck)] = draw_map(h, path, category)
-        views["policy_views"] = tile(frames)
-        print(f"policy {ck}: {'success' if ep['success'] else 'failure'} in {ep['steps']} steps, "
-              f"SPL {ep['spl']:.2f}")
+        walks[f"policy {os.path.basename(ck)}"] = (ep, *walk(cfg.seed, ep["actions"])[::-1],
+                                                   "policy_views")
         summary.update(policy=ck, policy_success=bool(ep["success"]), policy_steps=int(ep["steps"]))
-    gap = np.full((maps["demonstrator"].shape[0], 12, 3), 255, np.uint8)
-    pictures = dict(map=np.concatenate(sum([[m, gap] for m in maps.values()], [])[:-1], 1), **views)
-    for key, img in pictures.items():
+    print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house; oracle horizon "
+          f"{d['oracle']} ({horizon_bin(d['oracle'])})")
+    legend = [(t, tint(t)) for t in dict.fromkeys(h.types)] + [
+        (f"target {category}: ringed", (255,) * 3), ("start", (0,) * 3), ("end", (255,) * 3),
+        ("first steps", walked(0)), ("last steps", walked(1))]
+    maps = []
+    for who, (e, path, frames, key) in walks.items():
+        print(f"{who}: {'success' if e['success'] else 'failure'} in {len(path) - 1} steps, SPL "
+              f"{e['spl']:.2f}")
+        maps.append(framed(draw_map(h, path, category), f"{who.split()[0]}: "
+                           f"{'success' if e['success'] else 'failure'}, {len(path) - 1} steps"))
         summary[key] = os.path.join(cfg.out, f"show-{cfg.seed}-{key.replace('_', '-')}.png")
-        write_png(summary[key], img)
+        write_png(summary[key], tile(frames))
+    summary["map"] = os.path.join(cfg.out, f"show-{cfg.seed}-map.png")
+    write_png(summary["map"], framed(beside(*maps, bottom=True),  # the maps level
+                                     f"episode {cfg.seed}: find a {category}", legend))
     summary["curves"] = learning_curves(cfg.out)
-    print(f"top-down map ({' | '.join(maps)}): {summary['map']}")
-    print("what they saw (16 frames, left to right, top to bottom): "
-          + ", ".join(summary[k] for k in views))
-    if summary["curves"]:
-        print(f"learning curves: {summary['curves']}")
+    print(f"pictures: the map {summary['map']}, what each saw (16 frames) "
+          + ", ".join(summary[w[3]] for w in walks.values())
+          + (f", learning curves {summary['curves']}" if summary["curves"] else ""))
     return finish("show", summary)
 
 
 # ---------------------------------------------------------------- the bench
-# The bench's sizes: seconds a timed loop runs, the turns its latency is read at, and the
-# demonstrations imitation is timed on (the tests run it smaller)
-BENCH_SECONDS, BENCH_TURNS, BENCH_DEMOS = 5.0, (50, 100, 200, 400), 24
+# The bench's sizes: seconds each env loop runs, the turns latency is read at, the demonstrations
+# pruning is measured on (the tests run it smaller)
+BENCH_SECONDS, BENCH_TURNS, BENCH_DEMOS = 5.0, (50, 100, 200, 400), 10
 
 
+@torch.no_grad()
 def stage_bench(cfg, device):
-    """Env steps/s (one env, a batch), step latency with and without a KV cache, IL rate, pruning"""
-    # 1. environment steps per second, rendering included, on one core (random moves, no STOP):
-    # one env, and a rollout's batch stepped together, its frames in one render
-    rng = np.random.default_rng(cfg.seed)
-    moves = np.array([FORWARD, FORWARD, LEFT, RIGHT])
-    sps = {}
+    """Env steps/s (one env; ROLLOUT_BATCH stepped together, one render), policy ms/step with and
+    without the KV cache by turn (batch 1, real frames), visual tokens pruning keeps."""
+    rng, moves, sps = np.random.default_rng(cfg.seed), np.array([FORWARD, FORWARD, LEFT, RIGHT]), {}
     for rows in (1, ROLLOUT_BATCH):
         envs = [NavEnv() for _ in range(rows)]
         for i, env in enumerate(envs):  # the houses built before the clock starts
@@ -3208,143 +3215,80 @@ def stage_bench(cfg, device):
             for i, env in enumerate(envs):
                 if env.done:  # a new house every EVAL_STEPS
                     env.reset(TRAIN_SEEDS + rows + n + i)
-                env.move(int(moves[rng.integers(4)]))
+                env.move(int(moves[rng.integers(4)]))  # random moves, never STOP
             look(envs)
             n += rows
-        sps[str(rows)] = n / (time.time() - t0)
-    print(f"environment: {sps['1']:.0f} steps/s one env, {sps[str(ROLLOUT_BATCH)]:.0f} a batch of "
-          f"{ROLLOUT_BATCH} (render + physics + geodesic, one core, {IMG_H}x{IMG_W})")
-    # 2. per-step policy latency with and without the KV cache, batch 1, real frames
+        sps[rows] = round(n / (time.time() - t0))
     ck = os.path.join(cfg.out, "sft.pt")
-    trained = os.path.exists(ck)
-    policy = (load_checkpoint(ck, device, make_command(ck))[0] if trained
-              else Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device))
-    policy.eval()
+    policy = (load_checkpoint(ck, device, make_command(ck))[0] if os.path.exists(ck) else
+              Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)).eval()
     T = BENCH_TURNS[-1] + 1
-    frames = np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=T)])[0])
-
-    # timed by hand, not torch.utils.benchmark: a cached step's latency depends on the steps
-    # before it, and the no-cache row is timed alike so that the two compare
-    def cached_ms(delta, repeats=3):  # median of the 10 steps up to each turn count, 3 rollouts
-        live = torch.ones(1, dtype=torch.bool, device=device)
-        ms = np.zeros((repeats, T))
-        goal = torch.zeros(1, dtype=torch.long, device=device)
-        for r in range(repeats):
-            cache, pruner = policy.new_cache(1, T), Pruner(1, delta, T, policy.P, device)
-            for t in range(T):
-                s = time.perf_counter()
-                x = policy.encode(frames[t:t + 1])
-                keep = pruner(x, live)
-                prev = torch.tensor([FORWARD if t else START], device=device)
-                policy.step(cache, x, prev, torch.tensor([t], device=device), keep, goal, live)
-                ms[r, t] = 1e3 * (time.perf_counter() - s)
-        return {str(k): float(np.median(ms[:, max(k - 9, 0):k + 1])) for k in BENCH_TURNS}
-    kv = cached_ms(cfg.delta)
+    x = policy.encode(np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=T)])[0]))
+    cache, pruner = policy.new_cache(1, T), Pruner(1, cfg.delta, T, policy.P, device)
+    live, ms = torch.ones(1, dtype=torch.bool, device=device), []
+    for t in range(T):  # timed by hand: a cached step's cost grows with the steps before it
+        s, prev = time.perf_counter(), torch.tensor([FORWARD if t else START], device=device)
+        policy.step(cache, x[t:t + 1], prev, torch.tensor([t], device=device),
+                    pruner(x[t:t + 1], live), torch.zeros_like(prev), live)
+        ms.append(1e3 * (time.perf_counter() - s))
+    kv = {k: round(float(np.median(ms[max(k - 9, 0):k + 1])), 2) for k in BENCH_TURNS}
     nocache = {}
-    with torch.no_grad():
-        for k in BENCH_TURNS:  # re-encode the whole history each step: what the cache saves
-            s = time.perf_counter()
-            for _ in range(3):
-                x = policy.encode(frames[:k + 1]).cpu().numpy()
-                keep = prune_masks([x], cfg.delta)[0]
-                policy([dict(feats=x, actions=np.ones(k + 1, int), keep=keep, cat=0)])
-            nocache[str(k)] = 1e3 * (time.perf_counter() - s) / 3
-    print(f"{'turns':<24}" + "".join(f"{k:>8}" for k in BENCH_TURNS))
-    print(f"{'KV cache (ms/step)':<24}" + "".join(f"{kv[str(k)]:8.2f}" for k in BENCH_TURNS))
-    print(f"{'no cache (ms/step)':<24}" + "".join(f"{nocache[str(k)]:8.2f}" for k in BENCH_TURNS))
-    # 3. imitation steps per second, on batches drawn as training draws them
-    demos = [demonstrate(TRAIN_SEEDS + k) for k in range(BENCH_DEMOS)]
-    demos = attach_features(policy, demos, cfg.delta)
-    il = imitation_rate(policy, demos, cfg, 2 * BENCH_SECONDS)
-    print(f"imitation: {il['steps_per_s']:.2f} steps/s (batches of {cfg.batch} drawn as training "
-          f"draws them, {il['tokens_per_step']:.0f} tokens a step, one process, "
-          f"{torch.get_num_threads()} threads)")
-    # 4. pruning: tokens kept on demonstrations, latency at the most turns, SR of the SFT checkpoint
-    n_eval = min(cfg.eval_episodes, 100)
-    feats = [d["feats"] for d in demos[:10]]
-    pruning = []
-    for delta in sorted({1.0, 0.998, cfg.delta, 0.99, 0.98, 0.95}, reverse=True):
-        kept = float(np.mean(np.concatenate([m[1:].ravel() for m in prune_masks(feats, delta)])))
-        c = dataclasses.replace(cfg, delta=delta, eval_episodes=n_eval)
-        sr = evaluate(policy, c, f"delta {delta}")["sr"] if trained else None
-        step_ms = cached_ms(delta)[str(BENCH_TURNS[-1])]
-        pruning.append(dict(delta=delta, kept_fraction=kept, step_ms=step_ms, sr=sr))
-    print(f"pruning (tokens kept on {len(feats)} demonstrations; SR on {n_eval} held-out episodes"
-          + ("" if trained else ": no SFT checkpoint, SR not measured") + "):")
-    for p in pruning:
-        sr = p["sr"] if p["sr"] is None else round(p["sr"], 1)
-        print(f"  delta {p['delta']:<5} keeps {100 * p['kept_fraction']:5.1f} %  "
-              f"{p['step_ms']:6.2f} ms/step at {BENCH_TURNS[-1]} turns  SR {sr}")
-    return finish("bench", dict(env_steps_per_s=sps, kv_step_ms=kv, nocache_step_ms=nocache,
-                                imitation=il, pruning=pruning, device=str(device),
-                                threads=torch.get_num_threads()))
-
-
-def imitation_rate(policy, demos, cfg, seconds):
-    """Steps/s and tokens/step of imitation on a copy of policy, batches drawn as training draws."""
-    policy = copy.deepcopy(policy)
-    opt = torch.optim.AdamW(policy.trainable(), lr=1e-4)
-    lengths = [len(d["actions"]) for d in demos]
-    sampler = LengthSampler(lengths, cfg.sampling, np.random.default_rng(cfg.seed))
-    batches = [[demos[i] for i in sampler(cfg.batch)] for _ in range(1000)]
-    for b in batches[:2]:  # warm-up
-        il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
-    n, tokens = 0, 0
-    t0 = time.perf_counter()  # by hand, not torch.utils.benchmark: each step has its own batch
-    while time.perf_counter() - t0 < seconds and 2 + n < len(batches):
-        b = batches[2 + n]
-        il_step(policy, opt, b, sum(len(d["actions"]) for d in b))
-        tokens += sum(1 + int(d["keep"].sum()) + len(d["actions"]) for d in b)  # valid tokens
-        n += 1
-    return dict(steps_per_s=n / (time.perf_counter() - t0), tokens_per_step=tokens / n)
+    for k in BENCH_TURNS:  # every step re-reads the whole history: what the cache saves
+        s, f = time.perf_counter(), x[:k + 1].cpu().numpy()
+        policy([dict(feats=f, actions=np.ones(k + 1, int), keep=prune_masks([f], cfg.delta)[0],
+                     cat=0)])
+        nocache[k] = round(1e3 * (time.perf_counter() - s), 2)
+    demos = attach_features(policy, [demonstrate(TRAIN_SEEDS + k) for k in range(BENCH_DEMOS)],
+                            cfg.delta)
+    kept = {d: float(np.mean(np.concatenate([m[1:].ravel() for m in prune_masks(
+        [e["feats"] for e in demos], d)]))) for d in sorted({1.0, cfg.delta, 0.99}, reverse=True)}
+    summary = dict(env_steps_per_s=sps, kv_step_ms=kv, nocache_step_ms=nocache,
+                   kept_after_first_frame=kept, device=str(device), threads=torch.get_num_threads())
+    print("\n".join(f"{k}: {v}" for k, v in summary.items()))
+    return finish("bench", summary)
 
 
 # ---------------------------------------------------------------- the CLI
-# The options each stage reads beyond those every stage reads (--help groups them so).
-STAGE_OPTIONS = {
-    "sft": ("sft (and the encoder and model every later stage loads)",
-            ("views", "pretrain_steps", "demos", "sft_steps", "batch", "lr", "sampling", "d_model",
-             "layers", "heads", "strips")),
-    "rl": ("rl (and the table's runs)", ("episodes", "kernel", "sigma", "gamma", "group_size",
-                                         "reward", "rl_lr", "ppo_epochs", "eval_every")),
-    "eval": ("eval, table and kernels", ("eval_seeds", "train_seeds", "eval_set", "checkpoint"))}
-# Each stage's options of those above (--stage X --help lists these)
-STAGE_READS = {"show": (), "bench": (), "sft": STAGE_OPTIONS["sft"][1],
-               "rl": STAGE_OPTIONS["rl"][1], "eval": ("eval_seeds", "eval_set", "checkpoint"),
-               "table": STAGE_OPTIONS["rl"][1] + ("eval_seeds", "train_seeds"),
-               "kernels": ("checkpoint", "group_size", "sigma")}
 # --smoke: sft, rl, eval and show small enough for a class (the table and kernels keep their sizes)
 SMOKE = dict(demos=60, views=2000, pretrain_steps=200, sft_steps=400, episodes=64, eval_episodes=20)
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    def _get_help_string(self, action):  # an empty default is no default worth printing
+        return action.help if action.default == "" else super()._get_help_string(action)
+
+
 def parse_args(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     pre = argparse.ArgumentParser(add_help=False)  # --stage X --help: the options X reads
     pre.add_argument("--stage")
     stage = pre.parse_known_args(argv)[0].stage
-    reads = STAGE_READS.get(stage, [n for _, names in STAGE_OPTIONS.values() for n in names])
-    every = p.add_argument_group("options of every stage")
-    every.add_argument("--smoke", action="store_true", help="sft, rl, eval, show small enough for "
-                       "a class (fewer demonstrations, views, steps, episodes: SMOKE), into "
-                       "runs/smoke")
-    group = {}
-    for title, names in STAGE_OPTIONS.values():
-        group.update(dict.fromkeys(names, p.add_argument_group(f"options of {title}")))
-    for f in dataclasses.fields(Config):
-        group.get(f.name, every).add_argument(
-            "--" + f.name.replace("_", "-"), type=f.metadata["parse"], default=f.default,
-            choices=f.metadata["choices"], help=f.metadata["help"] if f.name in reads
-            or f.name not in group else argparse.SUPPRESS)
+    p.add_argument("--smoke", action="store_true", help="sft, rl, eval, show small enough for a "
+                   "class (fewer demonstrations, views, steps, episodes: SMOKE), into runs/smoke")
+    groups, flags = {}, ["--" + f.name.replace("_", "-") for f in dataclasses.fields(Config)]
+    for flag, f in zip(flags, dataclasses.fields(Config)):  # grouped by the stages that read them
+        stages = f.metadata["stages"]
+        title = "every stage" if stages == STAGES else ", ".join(stages)
+        group = groups.setdefault(title, p.add_argument_group(f"options of {title}"))
+        group.add_argument(flag, type=f.metadata["parse"],
+                           default=f.default, choices=f.metadata["choices"],
+                           help=f.metadata["help"] if stage in stages + (None,) else
+                           argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.smoke:  # the preset's values where the command line gives none
         p.set_defaults(out="runs/smoke", **SMOKE)
         args = p.parse_args(argv)
     del args.smoke
     cfg = Config(**vars(args))
-    for f in dataclasses.fields(Config):  # range checks give one clear line, never a traceback
+    given = {a.split("=")[0] for a in argv}
+    unread = [flag for flag, f in zip(flags, dataclasses.fields(Config))
+              if flag in given and cfg.stage not in f.metadata["stages"]]
+    if unread:
+        print(f"note: --stage {cfg.stage} does not read {', '.join(unread)}")
+    for flag, f in zip(flags, dataclasses.fields(Config)):  # one clear line, never a traceback
         v, lo, hi = getattr(cfg, f.name), f.metadata["lo"], f.metadata["hi"]
-        flag = "--" + f.name.replace("_", "-")
         if v == "auto":  # --sigma auto
             continue
         if isinstance(v, float) and not math.isfinite(v):
@@ -3420,7 +3364,7 @@ def main(argv=None):
             tdist.destroy_process_group()
     n = cfg.ranks or (torch.cuda.device_count() if device.type == "cuda" else cores())
     n = min(n, PPO_BATCH, cfg.batch)
-    if cfg.stage in ("sft", "rl", "eval", "table", "kernels") and n > 1:
+    if cfg.stage in TRAINERS and n > 1:
         gpu_a_rank(device, n)
         return launch(run_stage, n, cfg, device, device=device)[0]
     return run_stage(cfg, device)

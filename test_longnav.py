@@ -3,12 +3,16 @@ independent expectation (hand-built layouts, pymunk's own queries, reference est
 here from their definitions in the papers), never against the function under test. In
 longnav.py's order: the task, the rollout, HAPO, training, then the world and the machinery. The
 suite runs on the CPU wherever it runs; the CUDA checks alone choose CUDA."""
+import contextlib
 import copy
 import dataclasses
 import json
 import math
+import multiprocessing
 import os
+import re
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -97,9 +101,16 @@ def test_reward_stays_finite_where_the_grid_sees_no_free_cell():
 
 
 def test_default_evaluation_set_covers_the_three_horizon_bins():
-    bins = [L.horizon_bin(L.episode(s)[5]) for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 200)]
-    share = {b: bins.count(b) / len(bins) for b in ("<50", "50-200", ">200")}
-    assert share[">200"] >= 0.15 and share["<50"] >= 0.1 and share["50-200"] >= 0.3, share
+    """The 200 held-out episodes' oracle horizons, binned here by the paper's thresholds: 41
+    under 50 steps, 114 of 50-200, 45 beyond 200 (counted once, when this test was written: a
+    change to the houses, the starts or the oracle moves them); horizon_bin bins them alike, the
+    edges 50 and 200 (both in the set) included."""
+    horizons = [L.episode(s)[5] for s in range(L.EVAL_SEEDS, L.EVAL_SEEDS + 200)]
+    bins = ["<50" if h < 50 else "50-200" if h <= 200 else ">200" for h in horizons]
+    assert [bins.count(b) for b in ("<50", "50-200", ">200")] == [41, 114, 45]
+    assert 50 in horizons and 200 in horizons                  # the edges are exercised
+    assert [L.horizon_bin(h) for h in horizons] == bins
+
     def house(seed):  # an episode's house is the first draw of its seed's generator
         return L.make_house(np.random.default_rng(seed))
     assert house(L.EVAL_SEEDS + 7) == L.episode(L.EVAL_SEEDS + 7)[0]
@@ -559,6 +570,43 @@ def naive_baseline(R, gamma, sigma, feature=lambda i, t: t):
     return G, V
 
 
+def loo_regression(G, F, kernel, new=None):
+    """Eq. (4) over a buffer, each step's V the kernel-weighted mean of the other trajectories'
+    returns: sum_{j != i} sum_t' k(F_i[t], F_j[t']) G_j[t'] / sum_{j != i} sum_t' k(...), for the
+    trajectories i in new (default all); F: each step's feature, k(a, b) of two arrays of them.
+    The loop over i written out, its double sum over (j, t') as one weighted sum over the others'
+    steps (the loop naive_baseline writes, checked equal below; quick enough for whole buffers).
+    Where no other step weighs (a lone group, or every weight underflows) V = 0: verl's RLOO."""
+    V = []
+    for i in range(len(G)) if new is None else new:
+        others = [j for j in range(len(G)) if j != i]
+        g = np.concatenate([np.asarray(G[j], float) for j in others])
+        w = kernel(np.asarray(F[i])[:, None], np.concatenate([F[j] for j in others])[None])
+        num, den = w @ g, w.sum(1)
+        V.append(np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0))
+    return V
+
+
+def gaussian(sigma):
+    """Eq. (9)'s k(f, f') = exp(-|f - f'|^2 / (2 sigma^2)); sigma = inf weighs all alike."""
+    return lambda a, b: np.exp(-((a - b) ** 2) / (2 * sigma ** 2))
+
+
+def same(a, b):
+    """The trajectory kernel: 1 within a group (here: a house's rollouts), 0 across."""
+    return (a == b).astype(float)
+
+
+def every(a, b):
+    """The constant kernel (sigma = inf): every other step weighs 1."""
+    return np.ones(np.broadcast_shapes(np.shape(a), np.shape(b)))
+
+
+def steps_to_walk(d):
+    """The distance kernel's feature: the geodesic distance before each step in 0.25 m steps."""
+    return np.array([round(x / 0.25) for x in d[:-1]])
+
+
 def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
     rng = np.random.default_rng(6)
     R = ragged(rng, 7, hi=25)
@@ -569,6 +617,10 @@ def test_vectorised_estimator_equals_the_naive_loop_and_excludes_itself():
         np.testing.assert_allclose(v, vr, atol=1e-10)
         np.testing.assert_allclose(g, gr, atol=1e-10)
         np.testing.assert_allclose(a, ar, atol=1e-10)
+    # the buffer-sized reference the tests below use regresses as the plain loop does
+    for v, vr in zip(loo_regression(G_ref, [np.arange(len(g)) for g in G_ref], gaussian(4.0)),
+                     V_ref):
+        np.testing.assert_allclose(v, vr, atol=1e-12)
     R2 = [r.copy() for r in R]
     R2[3] = R2[3] * 10 + 5                           # trajectory 3's own returns change ...
     _, _, V2 = L.hapo_advantages(R2, list(range(7)), 7, "timestep", sigma=4.0, gamma=0.9)
@@ -653,20 +705,44 @@ def test_r_squared_is_the_share_of_the_returns_variance_a_curve_of_t_explains():
 
 def test_sigma_auto_picks_the_sigma_a_plain_grid_search_picks():
     """--sigma auto: of the grid 1, 3, 10, 30, 100, 300, inf, the sigma whose leave-one-out baseline
-    (the plain loop) has the least squared error over the buffer's steps. Returns with a trend in
-    t under noise: neither the narrowest nor the widest wins, and without leaving the trajectory
-    out the narrowest would (it predicts each step from itself)."""
+    has the least squared error over the buffer's steps, its returns discounted at the run's gamma
+    (Eq. 3) and its steps compared by the run's kernel. Returns with a trend in t under noise: at
+    gamma 0 (G = r) against naive_baseline's loop; at gamma 0.95 against the loop of
+    loo_regression, by the timestep kernel and by the distance kernel (distances falling 0.2 m a
+    step). No choice is the narrowest or the widest, and each would differ had the search ignored
+    the discount (gamma 0's choice) or the distances (the timestep kernel's): checked."""
+    grid = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, math.inf)
+    assert L.SIGMA_GRID == grid
     rng = np.random.default_rng(11)
     R = [np.sin(np.arange(n) / 4) + rng.normal(0, 1.0, n) for n in rng.integers(10, 30, 12)]
-    grid = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, math.inf)
 
     def error(sigma):
         G, V = naive_baseline(R, 0.0, sigma)
         return np.mean(np.concatenate([(g - v) ** 2 for g, v in zip(G, V)]))
     expect = min(grid, key=error)
-    assert expect not in (grid[0], grid[-1]) and L.SIGMA_GRID == grid
+    assert expect not in (grid[0], grid[-1])
     assert L.auto_sigma(R, list(range(12)), "timestep", 0.0) == expect
+    # gamma 0.95; the trend slower, the noise larger, so that the discount moves the choice
+    rng = np.random.default_rng(0)
+    lens = rng.integers(20, 60, 10)
+    R = [np.sin(np.arange(n) / 8) + rng.normal(0, 2.0, n) for n in lens]
+    D = [np.abs(rng.uniform(3, 12) - 0.2 * np.arange(n + 1) + rng.normal(0, 0.4, n + 1))
+         for n in lens]
+    features = {"timestep": [np.arange(n) for n in lens], "distance": [steps_to_walk(d) for d in D]}
 
+    def plain_pick(kernel, gamma):  # the first of equals, as min takes it
+        G = [returns(r, gamma) for r in R]
+
+        def error(sigma):
+            V = loo_regression(G, features[kernel], gaussian(sigma))
+            return np.mean(np.concatenate([(g - v) ** 2 for g, v in zip(G, V)]))
+        return min(grid, key=error)
+    pick = {(k, g): plain_pick(k, g) for k in features for g in (0.0, 0.95)}
+    for k in features:
+        assert pick[k, 0.95] not in (grid[0], grid[-1]) and pick[k, 0.95] != pick[k, 0.0], pick
+    assert pick["distance", 0.95] != pick["timestep", 0.95], pick
+    assert L.auto_sigma(R, list(range(10)), "timestep", 0.95) == pick["timestep", 0.95]
+    assert L.auto_sigma(R, list(range(10)), "distance", 0.95, D) == pick["distance", 0.95]
 
 
 # ============================================================ 4. training (Sec. IV-C)
@@ -971,22 +1047,58 @@ TINY = [
 
 @pytest.fixture(scope="module")
 def sft_run(tmp_path_factory):
+    """The tiny SFT run every later test starts from. Its folder is shared: at the end, its sft.pt
+    is the one the run wrote and its evaluation record still that of the run's seed 3 over the 4
+    episodes (rl_run, which trains here, adds its seed 0's), or a test changed them."""
     out = str(tmp_path_factory.mktemp("run"))
-    return out, L.main(["--stage", "sft", "--out", out] + TINY)
+    summary = L.main(["--stage", "sft", "--out", out] + TINY)
+
+    def written():  # a file written anew, even alike, is another inode (save_atomic renames)
+        st = os.stat(os.path.join(out, "sft.pt"))
+        return st.st_ino, st.st_mtime_ns
+    before = written()
+    yield out, summary
+    assert written() == before, "a test rewrote the shared sft.pt"
+    with open(os.path.join(out, "sft.eval.json")) as f:
+        rec = json.load(f)
+    assert rec["episodes"] == 4 and 3 in rec["eval_seeds"], "a test rewrote sft.eval.json"
+    assert rec["seeds"][rec["eval_seeds"].index(3)] == json.loads(json.dumps(summary["trained"]))
 
 
-def test_tiny_sft_run_lowers_the_loss_and_writes_a_loadable_checkpoint(sft_run):
+def test_tiny_sft_run_lowers_the_loss_and_writes_a_loadable_checkpoint(sft_run, tmp_path,
+                                                                      monkeypatch):
+    """What the tiny run was asked for: --sft-steps 25 imitation steps logged, each at the rate the
+    linear decay from --lr 2e-3 to 0 gives it (0 once the last is done), the loss falling; one
+    checkpoint of the 25 steps whose config is the command line's; the held-out tables of the
+    --eval-episodes 4 episodes, before and after; the metrics file's last line, the summary. Run
+    again (on a copy: the fixture's folder is shared), it makes no demonstrations (they come from
+    the cache) and repeats the summary."""
     out, summary = sft_run
-    assert summary["loss_last"] < summary["loss_first"]
+    argv = ["--stage", "sft", "--out", out] + TINY
     policy, ck = L.load_checkpoint(os.path.join(out, "sft.pt"), "cpu", "")
-    assert ck["stage"] == "sft" and ck["step"] == 25 and "optimizer" in ck
+    assert ck["stage"] == "sft" and ck["step"] == 25 and not ck.get("interrupted")
+    assert ck["config"] == dataclasses.asdict(L.parse_args(argv))
+    [group] = ck["optimizer"]["param_groups"]
+    assert group["initial_lr"] == 2e-3 and group["lr"] == 0.0          # decayed to 0 at the end
     with open(os.path.join(out, "sft.jsonl")) as f:
-        last = json.loads(f.readlines()[-1])
-    assert last == json.loads(json.dumps(summary))
+        records = [json.loads(x) for x in f]
+    steps = [r for r in records if "step" in r]
+    assert [r["step"] for r in steps] == list(range(1, 26)) and len(records) == 26
+    np.testing.assert_allclose([r["lr"] for r in steps], [2e-3 * (1 - k / 25) for k in range(25)],
+                               rtol=1e-12)
+    loss = [r["loss"] for r in steps]
+    assert summary["loss_first"] == loss[0]
+    assert summary["loss_last"] == pytest.approx(np.mean(loss[-20:]))
+    assert summary["loss_last"] < summary["loss_first"]
+    assert records[-1] == json.loads(json.dumps(summary))
     for m in (summary["untrained"], summary["trained"]):
         assert m["episodes"] == 4 and sum(b["episodes"] for b in m["bins"].values()) == 4
-    # demos come from the cache now
-    again = L.main(["--stage", "sft", "--out", out] + TINY)
+    _copy_caches(out, tmp_path, ("demos-", "encoder-", "untrained.eval.json", "sft.eval.json"))
+    labels, real = [], L.shared              # the work ranks share out: "demos" makes the demos
+    monkeypatch.setattr(L, "shared", lambda fn, items, label, *a, **k: labels.append(label)
+                        or real(fn, items, label, *a, **k))
+    again = L.main(["--stage", "sft", "--out", str(tmp_path)] + TINY)
+    assert "demos" not in labels                              # they come from the cache
     assert {k: v for k, v in again.items() if k != "seconds"} == {
         k: v for k, v in summary.items() if k != "seconds"
     }
@@ -1045,25 +1157,40 @@ def rl_run(sft_run):
         return L.main(TINY_RL + ["--out", out, "--episodes", "32"]), passes
 
 
-def test_tiny_rl_run(sft_run, rl_run, monkeypatch):
+def test_tiny_rl_run(sft_run, rl_run, tmp_path, monkeypatch):
+    """What the tiny run was asked for: --episodes 32, so 32 // 16 = 2 updates, each a metrics line
+    counting its episodes, each one PPO pass of 16 / 4 minibatches, rollouts within the 40 steps
+    RL_STEPS was set to; the checkpoint of the 2 updates with the command line's config; the
+    held-out tables of --eval-episodes 4, before and after; every kernel's value error on the
+    same buffers, the run's correlation and rollout share from its updates; the frozen encoder
+    unchanged. Then a --kernel distance run of one update (on a copy of sft.pt: the fixture's
+    folder is shared) and its row."""
     out, sft = sft_run
     assert set(sft["encoder_accuracy"]) == {"object", "wall"}
     assert 0 < sft["pretrain_seconds"] < sft["seconds"]
     summary, passes = rl_run
     assert summary["episodes"] == 32 and set(summary["value_error"]) == {"all", "t<200", "t>=200"}
+    for m in (summary["before"], summary["after"]):
+        assert m["episodes"] == 4 and sum(b["episodes"] for b in m["bins"].values()) == 4
+    assert [len(stats) for _, stats in passes] == [4, 4]       # minibatches of 4 trajectories
     # every kernel, on the same buffers
     assert set(summary["value_error_by_kernel"]) == set(L.KERNELS)
     assert summary["value_error"] == summary["value_error_by_kernel"]["timestep"]
-    assert os.path.exists(os.path.join(out, "rl-timestep-s30.pt"))
+    ck = torch.load(os.path.join(out, "rl-timestep-s30.pt"), weights_only=True)
+    assert ck["stage"] == "rl" and ck["update"] == 2 and not ck.get("interrupted")
+    argv = TINY_RL + ["--out", out, "--episodes", "32"]       # the rl_run fixture's
+    assert ck["config"] == dataclasses.asdict(L.parse_args(argv))
     with open(os.path.join(out, "rl-timestep-s30.jsonl")) as f:
         lines = [json.loads(x) for x in f]
-    assert lines[0]["update"] == 1 and {
+    ups = [x for x in lines if "update" in x]
+    assert [x["update"] for x in ups] == [1, 2] and [x["episodes"] for x in ups] == [16, 32]
+    assert all(0 < x["steps"] <= 40 for x in ups)
+    assert {
         "sr", "ret", "loss", "kl", "entropy", "clip_frac", "ve", "ve_t<200", "ve_t>=200",
         "ve_by_kernel",
-    } <= set(lines[0])
-    assert lines[-1]["stage"] == "rl"
+    } <= set(ups[0])
+    assert lines[-1] == json.loads(json.dumps(summary)) and len(lines) == 3
     # the run's correlation: the updates' mean
-    ups = [x for x in lines if "update" in x]
     assert summary["return_correlation"] == pytest.approx(
         dict(
             timestep=np.mean([x["corr_t"] for x in ups]),
@@ -1079,8 +1206,8 @@ def test_tiny_rl_run(sft_run, rl_run, monkeypatch):
     # the vision encoder stays frozen: bit-identical in the pretraining cache, after SFT and RL
     [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
     pretrained = _encoder_weights(os.path.join(out, cache), prefix="")
-    for ck in ("sft.pt", "rl-timestep-s30.pt"):
-        after = _encoder_weights(os.path.join(out, ck))
+    for name in ("sft.pt", "rl-timestep-s30.pt"):
+        after = _encoder_weights(os.path.join(out, name))
         assert after.keys() == pretrained.keys() and all(
             torch.equal(after[k], pretrained[k]) for k in after
         )
@@ -1092,18 +1219,15 @@ def test_tiny_rl_run(sft_run, rl_run, monkeypatch):
     assert L.digest(start.state_dict()) == ck["start"]
     for name, w in start.state_dict().items():  # ... and all but the frozen encoder learned
         assert torch.equal(w, ck["model"][name]) == name.startswith("encoder."), name
+    _copy_caches(out, tmp_path, ("sft.pt",))
     monkeypatch.setattr(L, "RL_STEPS", 40)
-    d = L.main(
-        [
-            "--stage", "rl", "--out", out, "--episodes", "16", "--eval-episodes", "1", "--kernel",
-            "distance", "--device", "cpu", "--ranks", "1",
-        ]
-    )
-    assert (
-        d["row"] == "HAPO (distance, 30)"
-        and d["sigma"] == 30
-        and os.path.exists(os.path.join(out, "rl-distance-s30.pt"))
-    )
+    argv = ["--stage", "rl", "--out", str(tmp_path), "--episodes", "16", "--eval-episodes", "1",
+            "--kernel", "distance", "--device", "cpu", "--ranks", "1"]
+    d = L.main(argv)
+    assert d["row"] == "HAPO (distance, 30)" and d["sigma"] == 30 and d["episodes"] == 16
+    assert d["before"]["episodes"] == d["after"]["episodes"] == 1
+    ck = torch.load(tmp_path / "rl-distance-s30.pt", weights_only=True)
+    assert ck["update"] == 1 and ck["config"] == dataclasses.asdict(L.parse_args(argv))
     assert d["value_error"] == d["value_error_by_kernel"]["distance"]
 
 
@@ -1723,18 +1847,61 @@ def test_grounding_label_is_the_target_colour_in_the_frame(demos):
     assert n > 1000 and agree / n >= 0.995, agree / n
 
 
-def test_oracle_horizon_is_twice_a_shortest_path_follower():
-    house, grid, cat, goal, start, oracle = L.episode(1_000_035)
-    b = body_in(house, *start)
-    steps = 0
+def _field_at(grid, fld, x, y):
+    """A field's value at a point, as the grid defines it between cells: the least, over the 3 x 3
+    cells around it, of the cell's value plus the straight line to its centre."""
+    cx, cy = math.floor(x / L.CELL), math.floor(y / L.CELL)
+    return min((fld[j, i] + math.hypot((i + 0.5) * L.CELL - x, (j + 0.5) * L.CELL - y)
+                for j in range(cy - 1, cy + 2) for i in range(cx - 1, cx + 2)
+                if 0 <= i < grid.nx and 0 <= j < grid.ny), default=math.inf)
+
+
+def _follow(house, grid, goal, start):
+    """A shortest-path follower written out: each step, of the 12 headings' 0.25 m steps that the
+    agent's disc sweeps freely (pymunk's own query), the one landing lowest on the goal field, 0.02
+    m a turn breaking near-ties (the first of equals); FORWARD when facing it, else turn the short
+    way (left when both are); STOP within 0.75 m, or within 0.9 m when no step gets closer.
+    Returns its forward moves, its turns and the body where it stopped."""
+    body, n = body_in(house, *start), 360 // L.TURN_DEG
+    solid = pymunk.ShapeFilter(mask=L.WALLS | L.OBJS)
+    forward = turns = 0
     while True:
-        steps += 1
-        a = L.greedy_action(b, grid, goal, L.SUCCESS_M - 0.25)
-        if a == L.STOP:
-            break
-        b.act(a)
-    assert oracle == 2 * steps
-    assert grid.lookup(goal, [b.pos])[0] <= L.SUCCESS_M
+        x, y = body.pos
+        here, value = _field_at(grid, goal, x, y), []
+        for h in range(n):
+            th = math.radians(h * L.TURN_DEG)
+            p = (x + L.STEP_M * math.cos(th), y + L.STEP_M * math.sin(th))
+            free = body.space.segment_query_first((x, y), p, L.AGENT_R - 0.01, solid) is None
+            value.append(_field_at(grid, goal, *p) if free else math.inf)
+        if here <= L.SUCCESS_M - 0.25 or (here < L.SUCCESS_M - 0.1 and min(value) >= here):
+            return forward, turns, body
+        away = [min((h - body.heading) % n, (body.heading - h) % n) for h in range(n)]
+        best = min(range(n), key=lambda h: value[h] + 0.02 * away[h])
+        if best == body.heading:
+            body.act(L.FORWARD)
+            forward += 1
+        else:
+            left = (best - body.heading) % n
+            body.act(L.LEFT if left <= n - left else L.RIGHT)
+            turns += 1
+
+
+def test_oracle_horizon_is_twice_a_shortest_path_follower():
+    """The paper's oracle horizon: 2 x the steps a shortest-path oracle takes (its moves, its turns
+    and its STOP), here a follower written out in this file (not episode()'s loop), on episodes of
+    each bin (18, 150, 324 and 334 steps; one of 51 turns). Where it stops, the straight distance
+    to the target's surface is within the success radius, and its forward moves cover at least the
+    straight distance it closed (geometry alone, not the field)."""
+    for seed in (L.EVAL_SEEDS + 9, 1_000_035, L.EVAL_SEEDS + 58, L.EVAL_SEEDS + 52):
+        house, grid, cat, goal, start, oracle = L.episode(seed)
+        forward, turns, body = _follow(house, grid, goal, start)
+        assert oracle == 2 * (forward + turns + 1), seed
+
+        def straight(x, y):  # to the nearest target's box surface
+            return min(math.hypot(max(abs(x - o.x) - o.hx, 0), max(abs(y - o.y) - o.hy, 0))
+                       for o in house.objects if o.cat == cat)
+        assert straight(*body.pos) <= L.SUCCESS_M, seed
+        assert forward * L.STEP_M >= straight(*start[:2]) - straight(*body.pos) - 1e-9, seed
 
 
 # ============================================================ appendix B: the machinery
@@ -1792,6 +1959,57 @@ def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(
 
 
 # ------------------------------------------------------------ ranks and interrupts
+# A test that starts ranks bounds them: a hung rendezvous or collective fails the test after
+# RANKS_TIMEOUT seconds (generous: the machine may be loaded) and leaves no process running.
+RANKS_TIMEOUT = 300
+
+
+def _launch(fn, n, *args):
+    """L.launch(fn, n, *args) under a watchdog: ranks still running after RANKS_TIMEOUT are killed,
+    which launch reports as a dead rank, and the test fails saying so."""
+    fired = threading.Event()
+
+    def kill():
+        fired.set()
+        for p in multiprocessing.active_children():    # the ranks launch started
+            p.kill()
+    watchdog = threading.Timer(RANKS_TIMEOUT, kill)
+    watchdog.start()
+    try:
+        return L.launch(fn, n, *args)
+    finally:
+        watchdog.cancel()
+        if fired.is_set():
+            pytest.fail(f"ranks still running after {RANKS_TIMEOUT} s (a hung rendezvous?): killed")
+
+
+def _kill_group(p):
+    """SIGKILL to a child started in a session of its own, and to its process group with it (a
+    launcher's ranks): nothing is left running."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(p.pid, signal.SIGKILL)
+
+
+def _communicate(procs):
+    """Each child's (stdout, stderr) once all have ended; should any still run after RANKS_TIMEOUT,
+    all are killed with their groups and the test fails."""
+    fired = threading.Event()
+
+    def kill():
+        fired.set()
+        for p in procs:
+            _kill_group(p)
+    watchdog = threading.Timer(RANKS_TIMEOUT, kill)
+    watchdog.start()
+    try:
+        outs = [p.communicate() for p in procs]
+    finally:
+        watchdog.cancel()
+    if fired.is_set() and any(p.returncode == -signal.SIGKILL for p in procs):
+        pytest.fail(f"still running after {RANKS_TIMEOUT} s (a hung rendezvous?): killed; {outs}")
+    return outs
+
+
 def _hapo_update():
     """Rank-side: this rank's share of 16 short rollouts (4 groups of 4), gathered; HAPO advantages;
     one PPO pass with SGD. Returns (advantages, gradient norm of each minibatch, parameters after).
@@ -1858,7 +2076,7 @@ def test_two_ranks_make_one_process_update_evaluation_and_imitation(sft_run, tmp
     out, _ = sft_run
     _copy_caches(out, tmp_path)
     (A1, norms1, params1), episodes = _update_evaluation_and_imitation()
-    ranks = L.launch(_update_evaluation_and_imitation, 2, str(tmp_path))
+    ranks = _launch(_update_evaluation_and_imitation, 2, str(tmp_path))
     updates = [u for u, _ in ranks]
     # the same advantages on every rank
     assert updates[0][0] == updates[1][0]
@@ -1892,7 +2110,7 @@ def test_a_failing_rank_ends_the_run_with_one_line_and_keeps_the_checkpoint(sft_
     earlier = (tmp_path / "sft.pt").read_bytes()      # stands for an earlier run's rl checkpoint
     (tmp_path / "rl-timestep-s30.pt").write_bytes(earlier)
     with pytest.raises(SystemExit) as e:
-        L.launch(_failing_rl, 2, str(tmp_path))
+        _launch(_failing_rl, 2, str(tmp_path))
     assert e.value.code == "error: rank 1 failed: RuntimeError: second line"
     assert (tmp_path / "rl-timestep-s30.pt").read_bytes() == earlier
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
@@ -1907,20 +2125,17 @@ def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeyp
     one demonstration cache; more ranks than an update can split is one line."""
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("encoder-",))        # the demonstrations are made here
-    port = str(L.free_port())                          # as the launcher picks one
+    with socket.socket() as sock:                      # a free port on localhost
+        sock.bind(("127.0.0.1", 0))
+        port = str(sock.getsockname()[1])
     argv = [sys.executable, L.__file__, "--stage", "sft", "--out", str(tmp_path)] + MANY_RANKS
 
     def env(rank, world):
         return dict(os.environ, WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank),
                     MASTER_ADDR="127.0.0.1", MASTER_PORT=port)
-    procs = [subprocess.Popen(argv, env=env(r, 2), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for r in range(2)]
-    try:
-        outs = [p.communicate(timeout=300) for p in procs]
-    except subprocess.TimeoutExpired:                  # a rank left alone: fail, never orphan it
-        for p in procs:
-            p.kill()
-        outs = [p.communicate() for p in procs]
+    procs = [subprocess.Popen(argv, env=env(r, 2), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, start_new_session=True) for r in range(2)]
+    outs = _communicate(procs)                         # a rank left alone: fail, never orphan it
     assert [p.returncode for p in procs] == [0, 0], outs
     _assert_same_sft(str(tmp_path), out)
     assert len([f for f in os.listdir(tmp_path) if f.startswith("demos-")]) == 1
@@ -1946,16 +2161,24 @@ def test_ctrl_c_saves_a_loadable_checkpoint(sft_run, tmp_path, stage, ranks):
     long = ["--sft-steps", "100000"] if stage == "sft" else ["--episodes", "160000"]
     argv = [sys.executable, "-u", L.__file__, "--stage", stage, "--out", str(tmp_path)]
     argv += MANY_RANKS + long + ["--eval-episodes", "1", "--ranks", str(ranks)]
-    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    watchdog = threading.Timer(120, p.kill)            # a child that never trains fails, not hangs
+    # in a session of its own: the launcher and its ranks are one group to kill
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    watchdog = threading.Timer(RANKS_TIMEOUT, _kill_group, (p,))  # one that never trains fails
     watchdog.start()
     try:                                               # the first line of training's progress
         started = any(line.startswith(f"[{stage}] ") for line in p.stdout)
+        assert started, p.communicate()[1]
+        p.send_signal(signal.SIGINT)
+        try:
+            _, err = p.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            _kill_group(p)
+            pytest.fail(f"still running a minute after SIGINT: {p.communicate()[1]}")
     finally:
         watchdog.cancel()
-    assert started, p.communicate()[1]
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
+        if p.poll() is None:                           # failed midway: leave nothing running
+            _kill_group(p)
     unit = "step" if stage == "sft" else "update"
     assert p.returncode == 1 and f"interrupted at {unit} " in err, err
     k = int(err.split(f"interrupted at {unit} ")[1].split(":")[0])
@@ -1992,6 +2215,62 @@ def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_progress_line(m
 
 
 # ------------------------------------------------------------ metrics, evaluation, the table
+def test_the_rl_meter_records_each_kernels_plain_value_error_on_its_buffer(monkeypatch):
+    """RLMeter.record: each kernel's VE, the mean |G - V| over the update's new trajectories'
+    steps, V the leave-one-out regression over the whole buffer (loo_regression, G discounted
+    here at the run's gamma, 0.9), split at t = 200 (Tab. Horizon); the training kernel's as ve,
+    ve_t<200 and ve_t>=200; value_errors: each kernel's over every update's steps. Two updates of
+    synthetic trajectories (no simulator; about a third of 201-259 steps, so that both sides of
+    t = 200 hold steps) through rl_update into a buffer of 24, which drops 8 of the first update's
+    at the second."""
+    rng = np.random.default_rng(2)
+
+    def rollout(policy, seeds, keys, *args, **kwargs):  # falling distances, progress rewards
+        long = rng.random(len(seeds)) < 0.3
+        lens = np.where(long, rng.integers(201, 260, len(seeds)), rng.integers(5, 80, len(seeds)))
+        out = []
+        for s, n in zip(seeds, lens):
+            d = np.abs(rng.uniform(4, 20) - 0.2 * np.arange(n + 1) + rng.normal(0, 0.3, n + 1))
+            out.append(dict(seed=s, actions=np.ones(n, int), dist=d, success=bool(d[-1] < 1),
+                            rewards=-np.diff(d) - 0.01 + rng.normal(0, 0.1, n)))
+        return out
+    monkeypatch.setattr(L, "rollout", rollout)
+    monkeypatch.setattr(L, "ppo_update", lambda *a: [dict(loss=0.0, kl=0.0, entropy=1.0,
+                                                          clip_frac=0.0)])
+    cfg = L.parse_args(["--gamma", "0.9", "--ranks", "1"])
+    meter, buffer = L.RLMeter(cfg), deque(maxlen=24)
+    parts = ("all", "t<200", "t>=200")
+    total = {k: {p: [0.0, 0] for p in parts} for k in L.KERNELS}  # |G - V| summed, steps
+    for u in (1, 2):
+        trajs, est, stats, _, sigma = L.rl_update(None, None, None, cfg, buffer, u,
+                                                  np.random.default_rng(u), None)
+        rec = meter.record(u, buffer, trajs, est, stats, 2.0, 1.0, sigma)
+        assert len(buffer) == min(16 * u, 24) and sigma == 30.0
+        G = [returns(np.asarray(r), 0.9) for r, _, _ in buffer]
+        new = range(len(G) - 16, len(G))                    # the update's trajectories
+        assert all(np.array_equal(buffer[i][0], t["rewards"]) for i, t in zip(new, trajs))
+        features = {"constant": ([np.zeros(len(g)) for g in G], every),
+                    "trajectory": ([np.full(len(g), s) for g, (_, s, _) in zip(G, buffer)], same),
+                    "timestep": ([np.arange(len(g)) for g in G], gaussian(30.0)),
+                    "distance": ([steps_to_walk(d) for _, _, d in buffer], gaussian(30.0))}
+        t = np.concatenate([np.arange(len(G[i])) for i in new])
+        for kernel, (F, k) in features.items():
+            V = loo_regression(G, F, k, new)
+            err = np.concatenate([np.abs(G[i] - v) for i, v in zip(new, V)])
+            for part, pick in zip(parts, (t >= 0, t < 200, t >= 200)):
+                assert pick.any()
+                assert rec["ve_by_kernel"][kernel][part] == pytest.approx(err[pick].mean(),
+                                                                          rel=1e-9), kernel
+                total[kernel][part][0] += err[pick].sum()
+                total[kernel][part][1] += pick.sum()
+        ve = rec["ve_by_kernel"]["timestep"]                # the training kernel's
+        assert [rec["ve"], rec["ve_t<200"], rec["ve_t>=200"]] == [ve[p] for p in parts]
+    for kernel, v in meter.value_errors().items():
+        for part in parts:
+            s, n = total[kernel][part]
+            assert v[part] == pytest.approx(s / n, rel=1e-9), (kernel, part)
+
+
 def test_return_correlation_is_pearsons():
     rng = np.random.default_rng(17)
     G, f = [rng.normal(size=n) for n in (5, 9)], [rng.uniform(size=n) for n in (5, 9)]
@@ -2105,7 +2384,7 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     summaries = {"HAPO (sigma=30)": [summary(60, 0.5), summary(120, None)],
                  "HAPO (sigma=inf)": [None]}                         # a run without its summary
     cfg = L.parse_args([])
-    rows, paired = L.table_figures(records, summaries, cfg, long)
+    rows, paired, md = L.table_report(records, summaries, cfg, long)
     assert list(paired) == ["HAPO (sigma=30) - SFT", "REINFORCE++ (sparse) - SFT",
                             "HAPO (sigma=inf) - REINFORCE++ (sparse)",
                             "HAPO (sigma=30) - HAPO (sigma=inf)"]     # no per-traj, no distance
@@ -2126,10 +2405,10 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
         assert p["sr"][1] < p["sr"][0] < p["sr"][2]
         assert p["spl"][0] == pytest.approx(0.8 * p["sr"][0])             # spl = 0.8 x success
     # seed k against seed k: a row against a copy of itself differs by exactly nothing
-    same = L.table_figures(dict(records, **{"HAPO (sigma=inf)": list(s30)}), {}, cfg, long)[1]
+    same = L.table_report(dict(records, **{"HAPO (sigma=inf)": list(s30)}), {}, cfg, long)[1]
     assert same["HAPO (sigma=30) - HAPO (sigma=inf)"]["sr"] == [0.0, 0.0, 0.0]
-    fewer = L.table_figures({k: v for k, v in records.items() if "REINFORCE" not in k}, {}, cfg,
-                            long)[1]
+    fewer = L.table_report({k: v for k, v in records.items() if "REINFORCE" not in k}, {}, cfg,
+                           long)[1]
     assert list(fewer) == ["HAPO (sigma=30) - SFT", "HAPO (sigma=30) - HAPO (sigma=inf)"]
     assert all(fewer[k] == paired[k] for k in fewer)
     means = [100 * success([r]).mean() for r in s30]
@@ -2138,14 +2417,14 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     assert rows["SFT"]["std"] == sft[0]["std"] and rows["SFT"]["runs"] == 1
     far = [100 * success([r]).mean() for r in long["HAPO (sigma=30)"]]
     assert rows["HAPO (sigma=30)"]["long"][0]["sr"] == pytest.approx(np.mean(far))
-    unscored = L.table_figures(records, {}, cfg, dict(long, SFT=[]))
+    unscored = L.table_report(records, {}, cfg, dict(long, SFT=[]))
     assert unscored[0]["SFT"]["long"] is None
     assert unscored[1]["HAPO (sigma=30) - SFT"]["sr_long"] is None
     ve = rows["HAPO (sigma=30)"]["value_error"]
     assert ve["timestep"]["t>=200"] == 0.5 and ve["distance"]["all"] == pytest.approx(1.3)
     assert rows["HAPO (sigma=30)"]["seconds"] == [60, 120]
     assert rows["HAPO (sigma=inf)"]["seconds"] == []
-    md = L.table_markdown(rows, paired, cfg).splitlines()
+    md = md.splitlines()
     horizon = [x for x in md if x.startswith("| HAPO (sigma=30) | 2 | **")]
     assert horizon == ["| HAPO (sigma=30) | 2 | **1.000** / 1.100 / 1.200 / 1.300 | **1.000** / "
                        "1.100 / 1.200 / 1.300 | 1.000 / 1.100 / **0.500** / 1.300 | "
@@ -2185,10 +2464,15 @@ def test_the_long_horizon_set_is_every_held_out_episode_beyond_200_steps_from_it
 
 def test_kernels_stage_scores_each_baseline_on_one_offline_buffer(sft_run, tmp_path, monkeypatch):
     """--stage kernels: the checkpoint's rollouts of training houses in groups, recorded once as one
-    buffer; each baseline's mean |G - V| and R^2 there, recomputed here with the plain
-    leave-one-out regressions (the constant kernel: the mean of the other trajectories' steps;
-    sigma = 30: naive_baseline), over all episodes and those to and beyond 200 steps; the
-    pictures."""
+    buffer, and kernels.md's every row: each reward (dense; sparse, 1 at the last step of a
+    success), gamma (0.9, 0.95, 0.99) and baseline (the timestep kernel at sigma 1 to 300, sigma =
+    inf: the constant kernel, per-traj: the house's other rollouts, the distance kernel at --sigma
+    30), its VE (the mean |G - V|) and R^2 (1 - mean (G - V)^2 / Var G; 0 where G is constant) over
+    all episodes, those of oracle horizon to 200 steps and those beyond, recomputed here with
+    returns discounted here and the plain leave-one-out regression (loo_regression); the summary's
+    R^2 of every row; the pictures. Between the two runs the buffer (read back, not rolled out
+    again) is edited so that each part holds episodes and successes: three rollouts made successes
+    (a tiny policy has none), three others' horizons beyond 200 steps."""
     out, _ = sft_run
     _copy_caches(out, tmp_path, ("sft.pt",))
     monkeypatch.setattr(L, "BUFFER", 8)
@@ -2199,37 +2483,42 @@ def test_kernels_stage_scores_each_baseline_on_one_offline_buffer(sft_run, tmp_p
     buf = json.loads((tmp_path / path).read_text())
     assert len(buf) == 8 and len({b["seed"] for b in buf}) == 2          # 2 houses, 4 rollouts each
     assert all(b["seed"] >= L.TRAIN_SEEDS and len(b["rewards"]) <= 60 for b in buf)
-    for b in buf[::3]:                    # successes for the sparse rows (a tiny policy has none)
-        b["success"] = 1
+    far = np.isin(np.arange(8), [1, 2, 6])                 # across both houses, one a success
+    for i, b in enumerate(buf):
+        b["success"] = int(i % 3 == 0)                     # 0, 3 and 6
+        b["oracle"] = 300 if far[i] else min(b["oracle"], 200)
     (tmp_path / path).write_text(json.dumps(buf))
     monkeypatch.setattr(L.NavEnv, "reset", None)                       # the buffer is read back
     s = L.main(argv)
-    assert s["r2"]["dense 0.9"] == first["r2"]["dense 0.9"]
-    far = np.array([b["oracle"] > 200 for b in buf])
-    dense = [np.array(b["rewards"]) for b in buf]
-    sparse = [np.r_[np.zeros(len(r) - 1), float(b["success"])] for r, b in zip(dense, buf)]
+    assert s["r2"]["dense 0.9"] == first["r2"]["dense 0.9"]    # the edits touch no dense return
+    assert s["rollouts"] == 8 and s["beyond_200"] == 3
+    steps = [np.arange(len(b["actions"])) for b in buf]
+    baselines = [(f"sigma={x}", steps, gaussian(x)) for x in (1, 3, 10, 30, 100, 300)] + [
+        ("sigma=inf", steps, every), ("per-traj", [np.full(len(t), b["seed"]) for t, b in
+                                                   zip(steps, buf)], same),
+        ("distance, 30", [steps_to_walk(b["dist"]) for b in buf], gaussian(30.0))]
+    rewards = {"dense": [np.array(b["rewards"]) for b in buf],
+               "sparse": [np.r_[np.zeros(len(t) - 1), b["success"]] for t, b in zip(steps, buf)]}
 
-    def mean_of_others(G, same=lambda i, j: True):  # V of the constant or per-traj kernel
-        return [np.full(len(G[i]), np.concatenate([g for j, g in enumerate(G) if j != i
-                                                    and same(i, j)]).mean()) for i in range(8)]
-    md = (tmp_path / "kernels.md").read_text()
-    G = [returns(r, 0.9) for r in dense]
-    house = lambda i, j: buf[i]["seed"] == buf[j]["seed"]  # noqa: E731
-    V = {("dense", "sigma=inf"): mean_of_others(G), ("dense", "per-traj"): mean_of_others(G, house),
-         ("dense", "sigma=30"): naive_baseline(dense, 0.9, 30.0)[1],
-         ("sparse", "sigma=inf"): mean_of_others([returns(r, 0.9) for r in sparse])}
-    for (reward, name), v in V.items():
-        G = [returns(r, 0.9) for r in (dense if reward == "dense" else sparse)]
-        cells = []
-        for pick in (np.ones(8, bool), ~far, far):
-            g = np.concatenate([x for x, p in zip(G, pick) if p] or [np.zeros(0)])
-            e = g - np.concatenate([x for x, p in zip(v, pick) if p] or [np.zeros(0)])
-            cells.append(f"{np.abs(e).mean():.3f} / {100 * (1 - (e ** 2).mean() / g.var()):.1f}"
-                         if len(g) else "nan / nan")
-        assert f"| {reward} | 0.9 | {name} | " + " | ".join(cells) + " |" in md.splitlines()
-        e = np.concatenate([a - b for a, b in zip(G, v)])
-        r2 = 1 - np.mean(e ** 2) / np.concatenate(G).var()
-        assert s["r2"][f"{reward} 0.9"][name] == pytest.approx(r2, abs=1e-12)
+    def cell(G, V, pick):  # "VE / R^2 in %" of the episodes picked
+        g = np.concatenate([x for x, p in zip(G, pick) if p])
+        e = g - np.concatenate([x for x, p in zip(V, pick) if p])
+        r2 = 1 - np.mean(e ** 2) / g.var() if g.var() > 0 else 0.0
+        return f"{np.abs(e).mean():.3f} / {100 * r2:.1f}"
+    rows = []
+    for reward, R in rewards.items():
+        for gamma in (0.9, 0.95, 0.99):
+            G = [returns(r, gamma) for r in R]
+            for name, F, kernel in baselines:
+                V = loo_regression(G, F, kernel)
+                cells = [cell(G, V, pick) for pick in (np.ones(8, bool), ~far, far)]
+                rows.append(f"| {reward} | {gamma:g} | {name} | " + " | ".join(cells) + " |")
+                e, g = np.concatenate(G) - np.concatenate(V), np.concatenate(G)
+                assert s["r2"][f"{reward} {gamma:g}"][name] == pytest.approx(
+                    1 - np.mean(e ** 2) / g.var(), rel=1e-9, abs=1e-12), rows[-1]
+    md = (tmp_path / "kernels.md").read_text().splitlines()
+    assert "(3 beyond 200 steps)" in md[0]
+    assert [x for x in md if x.startswith(("| dense |", "| sparse |"))] == rows and len(rows) == 54
     for picture in ("heatmap", "fig5"):
         assert _read_png(s[picture])[2].shape[0] > 100
 
@@ -2413,26 +2702,65 @@ def test_bad_options_give_a_clear_error(argv, message, capsys):
     assert e.value.code == 2 and message in capsys.readouterr().err
 
 
-def test_help_groups_the_options_by_the_stage_that_reads_them(capsys):
+# what each stage reads beyond --stage, --out, --seed, --device, --delta and --smoke (the paper's
+# two stages' options, the evaluation's, the table's RL runs', whose kernel, reward and seed the
+# table sets itself, the kernels' buffer's, and the model bench times where there is no sft.pt)
+EVERY = {"--stage", "--out", "--seed", "--device", "--delta", "--smoke"}
+MODEL = {"--d-model", "--layers", "--heads", "--strips"}
+RL_RUN = {"--episodes", "--sigma", "--gamma", "--group-size", "--rl-lr", "--ppo-epochs",
+          "--eval-every", "--eval-episodes", "--ranks"}
+READS = {"sft": MODEL | {"--views", "--pretrain-steps", "--demos", "--sft-steps", "--batch",
+                         "--lr", "--sampling", "--eval-episodes", "--ranks"},
+         "rl": RL_RUN | {"--kernel", "--reward"}, "table": RL_RUN | {"--eval-seeds",
+                                                                  "--train-seeds"},
+         "eval": {"--eval-seeds", "--eval-set", "--checkpoint", "--eval-episodes", "--ranks"},
+         "kernels": {"--checkpoint", "--group-size", "--sigma", "--ranks"}, "show": set(),
+         "bench": MODEL}
+
+
+@pytest.mark.parametrize("stage", sorted(READS))
+def test_help_shows_each_stage_the_options_it_reads_and_a_note_names_the_rest(stage, capsys):
+    """--stage X --help lists what X reads, and nothing else; an option X does not read is taken
+    with one note naming it; --help lists everything under the stages that read it."""
+    with pytest.raises(SystemExit):
+        L.main(["--stage", stage, "--help"])
+    shown = set(re.findall(r"^  (--[a-z-]+)", capsys.readouterr().out, re.M))
+    assert shown == EVERY | READS[stage]
+    unread = sorted(set().union(*READS.values()) - READS[stage])
+    argv = ["--stage", stage] + [x for flag in unread for x in (flag, _value(flag))]
+    L.parse_args(argv)
+    order = [f"--{f.name.replace('_', '-')}" for f in dataclasses.fields(L.Config)]
+    named = ", ".join(sorted(unread, key=order.index))
+    assert capsys.readouterr().out == f"note: --stage {stage} does not read {named}\n"
     with pytest.raises(SystemExit):
         L.main(["--help"])
     out = capsys.readouterr().out
-    heads = [out.index(h) for h in ("options of every stage", "options of sft", "options of rl",
-                                    "options of eval, table and kernels")]
-    assert heads == sorted(heads)
+    for flag in READS[stage]:  # under a heading that names the stage
+        heading = out[:out.index(f"\n  {flag} ")].rsplit("\noptions of ", 1)[1].split(":")[0]
+        assert stage in heading.split(", ") or heading == "every stage", (flag, heading)
 
-    def group(flag):  # 1 to 4: the heading the option stands under
-        return sum(out.index(flag + " ", heads[0]) > h for h in heads)
-    flags = ("--seed", "--delta", "--sft-steps", "--heads", "--sigma", "--eval-every",
-             "--eval-seeds", "--checkpoint")
-    assert [group(f) for f in flags] == [1, 1, 2, 2, 3, 3, 4, 4]
-    for stage, shown, hidden in (("rl", "--sigma", ("--sft-steps", "--checkpoint")),
-                                 ("kernels", "--checkpoint", ("--sft-steps", "--eval-seeds")),
-                                 ("show", "--seed", ("--sigma", "--sft-steps", "--checkpoint"))):
-        with pytest.raises(SystemExit):                        # --stage X --help: what X reads
-            L.main(["--stage", stage, "--help"])
-        out = capsys.readouterr().out
-        assert shown + " " in out and not any(h + " " in out for h in hidden), stage
+
+def _value(flag):
+    """A valid value of an option, not its default."""
+    return {"--kernel": "constant", "--reward": "sparse", "--sampling": "random",
+            "--eval-set": "standard", "--checkpoint": "x.pt", "--group-size": "2",
+            "--sigma": "10", "--delta": "0.99", "--heads": "4", "--d-model": "64",
+            "--strips": "8", "--ranks": "1", "--batch": "3", "--episodes": "32",
+            "--gamma": "0.9"}.get(flag, "2")
+
+
+def test_the_cli_says_what_sigma_inf_is_and_the_table_what_it_sets(capsys):
+    with pytest.raises(SystemExit):
+        L.parse_args(["--sigma", "inf"])
+    assert "sigma = inf is the constant kernel: --kernel constant" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        L.main(["--stage", "table", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "the table sets each run's --kernel, --reward and --seed" in out
+    with pytest.raises(SystemExit):
+        L.main(["--stage", "eval", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "else sft.pt); kernels: whose rollouts (sft.pt)" in out and "(default: )" not in out
 
 
 def test_smoke_sets_a_small_run_that_the_command_line_still_overrides():
@@ -2448,11 +2776,15 @@ def test_a_stage_says_when_it_overwrites_a_checkpoint_of_other_options(sft_run, 
     path = os.path.join(out, "sft.pt")
     L.overwrite_note(path, L.parse_args(TINY), "sft")
     assert capsys.readouterr().out == ""                      # the same options: nothing to say
-    L.overwrite_note(path, L.parse_args(TINY + ["--lr", "0.01", "--sigma", "5"]), "sft")
+    cfg = L.parse_args(TINY + ["--lr", "0.01", "--sigma", "5"])
+    assert capsys.readouterr().out == "note: --stage sft does not read --sigma\n"
+    L.overwrite_note(path, cfg, "sft")
     line = capsys.readouterr().out                            # sigma: not an option of sft
     assert line.startswith(f"note: {path}") and "--lr 0.002" in line and "sigma" not in line
     assert "(another --out keeps both)" in line
-    L.overwrite_note(path, L.parse_args(TINY + ["--rl-lr", "0.5"]), "rl")  # rl needs its sft.pt
+    cfg = L.parse_args(TINY + ["--stage", "rl", "--rl-lr", "0.5"])
+    capsys.readouterr()                                       # its note: rl reads no --demos
+    L.overwrite_note(path, cfg, "rl")                         # rl needs its sft.pt
     line = capsys.readouterr().out
     keep = "(another --out holding a copy of sft.pt keeps both)\n"
     assert "--rl-lr 0.0001" in line and line.endswith(keep)
@@ -2479,38 +2811,58 @@ def _read_png(path):
 
 def test_bench_runs_at_a_tiny_size(sft_run, tmp_path, monkeypatch):
     """--stage bench, made small: every figure is there, and what it says pruning keeps is what
-    Eq. (6) written out keeps of the same demonstrations."""
+    Eq. (6) written out keeps of the same demonstrations, at each delta."""
     out, _ = sft_run
-    _copy_caches(out, tmp_path, ("sft.pt",))                  # a trained policy: SR is measured
+    _copy_caches(out, tmp_path, ("sft.pt",))                  # the trained policy's features
     monkeypatch.setattr(L, "BENCH_SECONDS", 0.2)
     monkeypatch.setattr(L, "BENCH_TURNS", (5, 10))
     monkeypatch.setattr(L, "BENCH_DEMOS", 3)
-    monkeypatch.setattr(L, "EVAL_STEPS", 40)
-    b = L.main(["--stage", "bench", "--out", str(tmp_path), "--eval-episodes", "1",
-                "--device", "cpu"])
-    assert set(b["env_steps_per_s"]) == {"1", str(L.ROLLOUT_BATCH)}
-    assert min(b["env_steps_per_s"].values()) > 0
-    assert set(b["kv_step_ms"]) == set(b["nocache_step_ms"]) == {"5", "10"}
-    il = b["imitation"]
-    assert il["steps_per_s"] > 0 and il["tokens_per_step"] > 0
-    kept = {p["delta"]: p["kept_fraction"] for p in b["pruning"]}
-    assert kept[1.0] == 1.0 and all(p["sr"] is not None for p in b["pruning"])
+    b = L.main(["--stage", "bench", "--out", str(tmp_path), "--device", "cpu"])
+    assert set(b["env_steps_per_s"]) == {1, L.ROLLOUT_BATCH}
+    assert set(b["kv_step_ms"]) == set(b["nocache_step_ms"]) == {5, 10}
+    assert min(*b["env_steps_per_s"].values(), *b["kv_step_ms"].values(),
+               *b["nocache_step_ms"].values()) > 0
+    kept = b["kept_after_first_frame"]
     policy = L.load_checkpoint(str(tmp_path / "sft.pt"), torch.device("cpu"), "")[0]
     feats = [policy.encode(L.demonstrate(L.TRAIN_SEEDS + k)["frames"]).numpy() for k in range(3)]
-    delta = L.Config().delta
-    masks = [_reference_masks(f, delta)[1:].ravel() for f in feats]
-    assert kept[delta] == pytest.approx(np.mean(np.concatenate(masks)))
+    assert set(kept) == {1.0, L.Config().delta, 0.99} and kept[1.0] == 1.0
+    for delta in kept:
+        masks = [_reference_masks(f, delta)[1:].ravel() for f in feats]
+        assert kept[delta] == pytest.approx(np.mean(np.concatenate(masks)))
+
+
+def _panel_at(img, panel, x):
+    """The row where panel stands in img at column x, else None."""
+    h, w = panel.shape[:2]
+    return next((y for y in range(img.shape[0] - h + 1)
+                 if np.array_equal(img[y:y + h, x:x + w], panel)), None)
 
 
 def test_show_draws_the_house_the_walk_and_the_views(tmp_path):
+    """The map: 20 px a metre, y up, the start a black disc, every target ringed white within
+    0.25 m of its surface and black out to 0.35 m, a 2 m scale bar; titled, over a legend."""
     s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path), "--device", "cpu"])
-    house, *_ , start, _ = L.episode(3)
+    house, _, cat, *_, start, _ = L.episode(3)
     m, v = _read_png(s["map"])[2], _read_png(s["views"])[2]
     W, H = house.size
-    assert m.shape == (H * 20, W * 20, 3)                                    # 20 px per metre
+    panel = L.draw_map(house, L.demonstrate(3)["path"], cat)
+    assert panel.shape == (H * 20, W * 20, 3) and m.shape[1] == W * 20      # 20 px per metre
+    assert _panel_at(m, panel, 0) > 0                                       # under its titles
     x, y = start[0] * 20, (H - start[1]) * 20                                # y up
-    # the start: a black disc
-    assert np.all(m[int(y), int(x)] == 0)
+    assert np.all(panel[int(y), int(x)] == 0)                                # the start: black
+    # the targets' rings, written out: pixel centres by their distance to each box's surface
+    ys, xs = (np.mgrid[int(H * 20) - 1:-1:-1, 0:int(W * 20)] + 0.5) / 20       # y up, as drawn
+    d = {i: np.hypot(np.maximum(np.abs(xs - o.x) - o.hx, 0), np.maximum(np.abs(ys - o.y) - o.hy, 0))
+         for i, o in enumerate(house.objects)}
+    body = np.any([d[i] <= 0 for i in d], 0)                                 # under an object
+    away = np.hypot(xs - 0.5, ys - 0.5) > 0.3                                # from a one-point walk
+    ring = L.draw_map(house, [(0.5, 0.5)], cat)
+    targets = [i for i, o in enumerate(house.objects) if o.cat == cat]
+    white = np.any([(d[i] > 0) & (d[i] <= 0.25) for i in targets], 0) & ~body & away
+    black = np.any([(d[i] > 0.25) & (d[i] <= 0.35) for i in targets], 0) & ~white & ~body & away
+    black[-26:] = white[-26:] = False                                        # the scale bar
+    assert white.sum() > 100 and np.all(ring[white] == 255) and np.all(ring[black] == 0)
+    assert np.all(panel[-12:-8, 10:50] == 0)                                 # 2 m: 40 px
     tiles = min(16, s["steps"])
     assert v.shape == (-(-tiles // 4) * (L.IMG_H * 3 + 4), 4 * (L.IMG_W * 3 + 4), 3)
     assert s["success"] and s["steps"] > 0 and "policy" not in s and s["curves"] is None
@@ -2520,27 +2872,20 @@ def test_show_with_a_checkpoint_draws_the_policys_walk_beside_the_demonstrators(
     out, _ = sft_run
     (tmp_path / "sft.pt").write_bytes(open(os.path.join(out, "sft.pt"), "rb").read())
     s = L.main(["--stage", "show", "--seed", "3", "--out", str(tmp_path), "--device", "cpu"])
-    house, *_, start, _ = L.episode(3)
+    house, _, cat, *_ = L.episode(3)
     W, H = house.size
     m = _read_png(s["map"])[2]
-    assert m.shape == (H * 20, 2 * W * 20 + 12, 3) and s["policy"].endswith("sft.pt")
-    # its start, on the right map
-    x, y = start[0] * 20 + W * 20 + 12, (H - start[1]) * 20
-    assert np.all(m[int(y), int(x)] == 0)
-    ep = L.rollout(
-        L.load_checkpoint(s["policy"], "cpu", "")[0],
-        [3],
-        [(3, 3)],
-        L.EVAL_STEPS,
-        L.Config().delta,
-        rows=1,
-    )[0]
-    # the same walk, replayed
+    assert m.shape[1] == 2 * W * 20 + 12 and s["policy"].endswith("sft.pt")
+    ep = L.rollout(L.load_checkpoint(s["policy"], "cpu", "")[0], [3], [(3, 3)], L.EVAL_STEPS,
+                   L.Config().delta, rows=1)[0]
+    # the same walk, replayed, on the right map, level with the demonstrator's
     frames, path = L.walk(3, ep["actions"])
     assert s["policy_steps"] == len(ep["actions"]) == len(frames) and len(path) == len(frames) + 1
+    right = L.draw_map(house, path, cat)
+    demonstrator = L.draw_map(house, L.demonstrate(3)["path"], cat)
+    assert _panel_at(m, right, int(W * 20) + 12) == _panel_at(m, demonstrator, 0) > 0
     xe, ye = path[-1]
-    # where it ended: a white disc
-    assert np.all(m[int((H - ye) * 20), int(xe * 20 + W * 20 + 12)] == 255)
+    assert np.all(right[int((H - ye) * 20), int(xe * 20)] == 255)            # the end: white
     v = _read_png(s["policy_views"])[2]
     assert v.shape[1] == 4 * (L.IMG_W * 3 + 4)
 
@@ -2563,7 +2908,7 @@ def test_learning_curves_put_the_curve_where_its_data_say(tmp_path):
     (x0, x1), (y0, y1) = (cols.min(), cols.max()), (rows.min(), rows.max())
     mx, my = steps.reshape(10, 50).mean(1), loss.reshape(10, 50).mean(1)
     px = x0 + (mx - mx.min()) / (mx.max() - mx.min()) * (x1 - x0)
-    py = y1 - (my - my.min()) / (my.max() - my.min()) * (y1 - y0)
+    py = y1 - my / my.max() * (y1 - y0)                                   # the y axis from 0
     curve = np.all(img == L.COLOURS[0], -1)
     for x, y in zip(px.round().astype(int), py.round().astype(int)):
         assert curve[y - 1:y + 2, x].any(), (x, y)
@@ -2573,22 +2918,21 @@ def test_learning_curves_put_the_curve_where_its_data_say(tmp_path):
 def test_heat_map_colours_each_cell_by_its_value():
     """White at 0, blue at the largest value, red as far below 0: each cell's colour, found in the
     picture, in the order of the row."""
-    img = L.heat_map("t", ["a"], ["x", "y", "z", "w"], [[2.0, 0.0, -2.0, 1.0]]).astype(int)
+    img = L.heat_map("t", ["a"], ["x", "y", "z", "w"], [[2.0, 0.0, -2.0, 1.0]], "row", "column")
+    img = img.astype(int)
     blue, red, white, half = (255 - np.array([[224, 136, 75], [40, 200, 200], [0, 0, 0],
                                               [112, 68, 37.5]])).astype(int)
     x = [np.flatnonzero(np.all(img == c, -1).any(0)) for c in (blue, red, half)]
     assert all(len(c) > 40 for c in x) and x[0].max() < x[1].min() < x[1].max() < x[2].min()
-    cell = img[66, x[0].max() + 10:x[1].min() - 10]              # the middle cell: white
+    rows = np.flatnonzero(np.all(img == blue, -1).any(1))
+    cell = img[rows.max(), x[0].max() + 10:x[1].min() - 10]   # the second cell: white (below 0.0)
     assert np.all(cell == white)
 
 
-def test_png_writer_round_trips():
+def test_png_writer_round_trips(tmp_path):
     img = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
-    path = os.path.join(os.path.dirname(__file__), ".test.png")
-    try:
-        L.write_png(path, img)
-        signature, filters, pixels = _read_png(path)
-    finally:
-        os.remove(path)
+    path = str(tmp_path / "test.png")                          # never beside the code
+    L.write_png(path, img)
+    signature, filters, pixels = _read_png(path)
     assert signature == b"\x89PNG\r\n\x1a\n"
     assert np.all(filters == 0) and np.array_equal(pixels, img)
