@@ -2059,10 +2059,11 @@ def start_rank(device, r, n):
         sys.stdout = sys.stderr = open(os.devnull, "w")
 
 
-@record  # a rank's exception, written where launch reads it
+@record  # a rank's exception, written where launch (or torchrun) reads it
 def _rank_main(device, fn, args):
-    signal.signal(signal.SIGINT, _interrupt)  # a Ctrl-C: save what training has (SIGTERM, which
-    quiet_swallowed_interrupts()              # the launcher sends when a rank fails: stop now)
+    signal.signal(signal.SIGINT, _interrupt)      # a Ctrl-C: save what training has
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # sent when another rank fails: stop, unsaved
+    quiet_swallowed_interrupts()
     start_rank(device, int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]))
     try:  # the code's one-line error, or an interrupted run's notice: rank 0's reaches stderr
         return fn(*args)
@@ -2083,7 +2084,7 @@ def launch(fn, n, *args, device=torch.device("cpu")):
     if signal.getsignal(signal.SIGTERM) is _interrupt:  # as a program: SIGTERM saves as Ctrl-C
         signal.signal(signal.SIGTERM, lambda *_: os.kill(os.getpid(), signal.SIGINT))
     try:
-        done = elastic_launch(config, _rank_main)(device, fn, args)
+        results = elastic_launch(config, _rank_main)(device, fn, args)
     except SignalException:
         sys.exit(1)  # rank 0 has said where it saved
     except ChildFailedError as e:
@@ -2096,7 +2097,7 @@ def launch(fn, n, *args, device=torch.device("cpu")):
         r, f = min(e.failures.items())
         sys.exit(1 if r == 0 and f.exitcode == 1 else f"error: rank {r} died (exit code "
                                                       f"{f.exitcode})")
-    return [done[r] for r in range(n)]
+    return [results[r] for r in range(n)]
 
 
 # ---------------------------------------------------------------- caches and checkpoints
@@ -2310,7 +2311,7 @@ def finish(stage, summary, metrics_path=None):
     return summary
 
 
-def table(rows, cfg):
+def print_table(rows, cfg):
     """Print rows of (name, summary) in the shape of the paper's multi-turn table."""
     n = rows[0][1]
     where = (f"seeds {EVAL_SEEDS}..{EVAL_SEEDS + n['episodes'] - 1}" if cfg.eval_set == "standard"
@@ -2348,7 +2349,7 @@ def describe(policy, demos, delta):
 
 
 def report_sft(cfg, untrained, trained, check, losses, pretrained, t0, ck_path, metrics):
-    table([("No Training", untrained), (f"SFT ({cfg.sampling})", trained)], cfg)
+    print_table([("No Training", untrained), (f"SFT ({cfg.sampling})", trained)], cfg)
     print(f"instruction check: p(STOP) at the demonstrator's stops {check['right']:.3f} with the "
           f"right goal, {check['wrong']:.3f} with a wrong one (a grounded policy: far lower)")
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
@@ -2451,7 +2452,7 @@ def row_label(cfg):
 
 def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
     label = row_label(cfg)
-    table([("SFT", before), (label, after)], cfg)
+    print_table([("SFT", before), (label, after)], cfg)
     by_kernel = meter.value_errors()
     print("value error |G - V| of each kernel's baseline on the same buffers (trained with: *):")
     for k, v in by_kernel.items():
@@ -2599,7 +2600,7 @@ def stage_eval(cfg, device):
     policy, ck = load_checkpoint(path, device, make_command(path))
     start_notes(path, ck, cfg)
     rec = recorded_eval(policy, path[:-3] if path.endswith(".pt") else path, cfg)
-    table([(f"eval seed {k}", m) for k, m in zip(rec["eval_seeds"], rec["seeds"])]
+    print_table([(f"eval seed {k}", m) for k, m in zip(rec["eval_seeds"], rec["seeds"])]
           + [("mean", rec["mean"])], cfg)
     std = rec["std"]
     print(f"spread over the seeds (standard deviation): SR {std['sr']:.1f}, SPL {std['spl']:.1f}; "
@@ -2644,7 +2645,7 @@ def run_summary(stem):
 
 def paired_difference(a, b, rng, n=2000):
     """The mean of a - b, (training seeds, evaluation seeds, episodes) paired cell by cell, and a
-    bootstrap 95 % interval resampling seeds, seeds, then episodes, alike for both."""
+    bootstrap 95 % interval resampling the three independently (crossed), alike for both."""
     d = np.asarray(a, float) - np.asarray(b, float)
 
     def counts(m):  # how often each of m items is drawn in each of n resamples of m
@@ -2810,8 +2811,9 @@ def r_squared(G, V):
 def offline_buffer(policy, cfg):
     """BUFFER rollouts of training episodes in groups of group_size at RL's step budget (each rank
     its share), cached in the run folder under a key of the weights, code and settings."""
-    code = WORLD_CODE + (episode, NavEnv, look, Encoder, Pruner, KVCache, rope, Block, Policy,
-                         sample, rollout, training_episodes, offline_buffer)
+    code = WORLD_CODE + (episode, greedy_action, NavEnv, look, Encoder, kept_first, Pruner,
+                         KVCache, rope, Block, Policy, sample, rollout, training_episodes,
+                         offline_buffer)
     key = cache_key(code, WORLD_CONSTANTS + ("RL_STEPS", "BUFFER", "TRAIN_SEEDS", "ROLLOUT_BATCH"),
                     digest(policy.state_dict()), cfg.seed, cfg.group_size, cfg.delta)
     path = os.path.join(cfg.out, f"buffer-{key}.json")
@@ -2889,10 +2891,10 @@ def stage_kernels(cfg, device):
     save_atomic(os.path.join(cfg.out, "kernels.md"), lambda f: f.write(md.encode()))
     words = [n.replace("sigma=", "").replace("per-traj", "per-trajectory") for n in names]
     heat = heat_map("r2 %: the share of var(g) each leave-one-out baseline predicts, all steps "
-                    "(blue: most; red: worse than the mean)", [f"{r}, {g:g}" for r, g in rows],
+                    "(blue: most, red: worse than the mean)", [f"{r}, {g:g}" for r, g in rows],
                     words, [[100 * figures[r, g, n, "all"][1] for n in names] for r, g in rows],
-                    "reward, gamma", "sigma of the timestep kernel (inf: constant); the "
-                    "per-trajectory and distance kernels")
+                    "reward, gamma", "timestep kernel by sigma (inf: constant), then "
+                    "per-trajectory, distance")
     G = fig5["sigma=30"][0]
     t = np.concatenate([np.arange(len(g)) for g in G])
     pick = np.random.default_rng(0).random(len(t)) < 0.05
@@ -2978,7 +2980,8 @@ COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 
 
 
 def draw_text(img, x, y, text, colour=(0, 0, 0), s=2):
-    """Write text with its top-left corner at pixel (x, y), each font pixel s x s."""
+    """Write text with its top-left corner at pixel (x, y), each font pixel s x s (a character
+    FONT lacks is a space)."""
     for k, ch in enumerate(text.lower()):
         for i in range(15):
             if FONT.get(ch, 0) >> (14 - i) & 1:
@@ -3172,6 +3175,8 @@ def stage_show(cfg, device):
         walks[f"policy {os.path.basename(ck)}"] = (ep, *walk(cfg.seed, ep["actions"])[::-1],
                                                    "policy_views")
         summary.update(policy=ck, policy_success=bool(ep["success"]), policy_steps=int(ep["steps"]))
+    else:
+        print(f"no checkpoint in {cfg.out}: the demonstrator alone (--stage sft makes sft.pt)")
     print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house; oracle horizon "
           f"{d['oracle']} ({horizon_bin(d['oracle'])})")
     legend = [(t, tint(t)) for t in dict.fromkeys(h.types)] + [
@@ -3224,20 +3229,24 @@ def stage_bench(cfg, device):
               Policy(cfg.d_model, cfg.layers, cfg.heads, cfg.strips).to(device)).eval()
     T = BENCH_TURNS[-1] + 1
     x = policy.encode(np.stack(walk(TRAIN_SEEDS + 1, moves[rng.integers(4, size=T)])[0]))
-    cache, pruner = policy.new_cache(1, T), Pruner(1, cfg.delta, T, policy.P, device)
-    live, ms = torch.ones(1, dtype=torch.bool, device=device), []
-    for t in range(T):  # timed by hand: a cached step's cost grows with the steps before it
-        s, prev = time.perf_counter(), torch.tensor([FORWARD if t else START], device=device)
-        policy.step(cache, x[t:t + 1], prev, torch.tensor([t], device=device),
-                    pruner(x[t:t + 1], live), torch.zeros_like(prev), live)
-        ms.append(1e3 * (time.perf_counter() - s))
-    kv = {k: round(float(np.median(ms[max(k - 9, 0):k + 1])), 2) for k in BENCH_TURNS}
+    live, ms = torch.ones(1, dtype=torch.bool, device=device), np.zeros((3, T))
+    for rep in range(3):  # timed by hand: a cached step's cost grows with the steps before it
+        cache, pruner = policy.new_cache(1, T), Pruner(1, cfg.delta, T, policy.P, device)
+        for t in range(T):
+            s, prev = time.perf_counter(), torch.tensor([FORWARD if t else START], device=device)
+            policy.step(cache, x[t:t + 1], prev, torch.tensor([t], device=device),
+                        pruner(x[t:t + 1], live), torch.zeros_like(prev), live)
+            ms[rep, t] = 1e3 * (time.perf_counter() - s)
+    kv = {k: round(float(np.median(ms[:, max(k - 9, 0):k + 1])), 2) for k in BENCH_TURNS}
     nocache = {}
     for k in BENCH_TURNS:  # every step re-reads the whole history: what the cache saves
-        s, f = time.perf_counter(), x[:k + 1].cpu().numpy()
-        policy([dict(feats=f, actions=np.ones(k + 1, int), keep=prune_masks([f], cfg.delta)[0],
-                     cat=0)])
-        nocache[k] = round(1e3 * (time.perf_counter() - s), 2)
+        f, took = x[:k + 1].cpu().numpy(), []
+        for _ in range(3):
+            s = time.perf_counter()
+            policy([dict(feats=f, actions=np.ones(k + 1, int), keep=prune_masks([f], cfg.delta)[0],
+                         cat=0)])
+            took.append(1e3 * (time.perf_counter() - s))
+        nocache[k] = round(float(np.median(took)), 2)
     demos = attach_features(policy, [demonstrate(TRAIN_SEEDS + k) for k in range(BENCH_DEMOS)],
                             cfg.delta)
     kept = {d: float(np.mean(np.concatenate([m[1:].ravel() for m in prune_masks(
@@ -3249,7 +3258,7 @@ def stage_bench(cfg, device):
 
 
 # ---------------------------------------------------------------- the CLI
-# --smoke: sft, rl, eval and show small enough for a class (the table and kernels keep their sizes)
+# --smoke: sft, rl, eval and show small enough for a class (the table takes its RL sizes too)
 SMOKE = dict(demos=60, views=2000, pretrain_steps=200, sft_steps=400, episodes=64, eval_episodes=20)
 
 
@@ -3341,8 +3350,9 @@ def main(argv=None):
     device = pick_device(cfg.device)
     try:  # an unusable run folder is one clear line now, not a traceback at the first write
         os.makedirs(cfg.out, exist_ok=True)
-        open(os.path.join(cfg.out, ".write-test"), "w").close()
-        os.remove(os.path.join(cfg.out, ".write-test"))
+        probe = os.path.join(cfg.out, f".write-test{os.getpid()}")  # one a rank under torchrun
+        open(probe, "w").close()
+        os.remove(probe)
     except OSError as e:
         sys.exit(f"error: cannot write to the run folder --out {cfg.out} ({e.strerror})")
     if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (the stages)
@@ -3357,11 +3367,7 @@ def main(argv=None):
                      f"minibatch of {PPO_BATCH}, an imitation --batch of {cfg.batch}), so at "
                      f"most that many")
         gpu_a_rank(device, int(os.environ.get("LOCAL_WORLD_SIZE", world_size)))
-        start_rank(device, int(os.environ["RANK"]), world_size)
-        try:
-            return run_stage(cfg, device)
-        finally:
-            tdist.destroy_process_group()
+        return _rank_main(device, run_stage, (cfg, device))  # a rank as launch starts one
     n = cfg.ranks or (torch.cuda.device_count() if device.type == "cuda" else cores())
     n = min(n, PPO_BATCH, cfg.batch)
     if cfg.stage in TRAINERS and n > 1:
