@@ -2206,7 +2206,8 @@ def save_encoder(path, encoder, report):
 
 
 def save_atomic(path, write):
-    """Rank 0 writes through a temporary file and renames it: a killed run leaves no torn file."""
+    """Rank 0 writes through a temporary file and renames it: a killed run leaves no torn
+    checkpoint, record, cache or picture (metrics lines are appended; readers skip a torn one)."""
     if rank() == 0:
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         tmp = f"{path}.tmp{os.getpid()}"
@@ -2301,7 +2302,8 @@ def log_metrics(path, record, mode="a"):
 
 
 def finish(stage, summary, metrics_path=None):
-    """Every stage ends with one JSON line of its headline figures (the metrics file's last)."""
+    """Every stage ends with one JSON line of its headline figures (sft's and rl's: also the last
+    line of their metrics file)."""
     summary = {"stage": stage, **summary}
     if metrics_path:
         log_metrics(metrics_path, summary)
@@ -3172,8 +3174,8 @@ def stage_show(cfg, device):
     if os.path.exists(ck):
         policy = load_checkpoint(ck, device, make_command(ck))[0]
         ep = rollout(policy, [cfg.seed], [(cfg.seed, cfg.seed)], EVAL_STEPS, cfg.delta, rows=1)[0]
-        walks[f"policy {os.path.basename(ck)}"] = (ep, *walk(cfg.seed, ep["actions"])[::-1],
-                                                   "policy_views")
+        frames, path = walk(cfg.seed, ep["actions"])
+        walks[f"policy {os.path.basename(ck)}"] = (ep, path, frames, "policy_views")
         summary.update(policy=ck, policy_success=bool(ep["success"]), policy_steps=int(ep["steps"]))
     else:
         print(f"no checkpoint in {cfg.out}: the demonstrator alone (--stage sft makes sft.pt)")
