@@ -3116,14 +3116,16 @@ def learning_curves(out):
             continue
         x, y = np.array([(r["episodes"], r["sr"]) for r in ups], float).T
         sr.append((name + " rollouts", *binned(x, y, 25), 0))
-        for end in (r for r in recs if r.get("stage") == "rl"):  # held-out: before, ..., after
+        end = next((r for r in recs if r.get("stage") == "rl"), None)  # its summary line
+        if end:  # held-out SR before, at each --eval-every, after
             held = [(0, end["before"]["sr"])] + [(e["update"] * ROLLOUT_BATCH, e["sr"])
                                                   for e in end["evals"]]
-            sr.append((name + " held-out", *np.array(held + [(end["episodes"],
-                                                              end["after"]["sr"])]).T, 3))
+            held.append((end["episodes"], end["after"]["sr"]))
+            sr.append((name + " held-out", *np.array(held).T, 3))
         chosen = [(r["update"], math.log10(min(float(r["sigma"]), 1e3))) for r in ups
                   if "sigma" in r]
-        auto += [(name, *np.array(chosen).T, 0)] if chosen else []
+        if chosen:  # --sigma auto
+            auto.append((name, *np.array(chosen).T, 0))
         if not ve or name.startswith("timestep"):
             ve_run, u = name, np.array([r["update"] for r in ups], float)
             ve = [(k, *binned(u, np.array([r["ve_by_kernel"][k]["all"] for r in ups]), 10), 0)
@@ -3212,7 +3214,9 @@ BENCH_SECONDS, BENCH_TURNS, BENCH_DEMOS = 5.0, (50, 100, 200, 400), 10
 def stage_bench(cfg, device):
     """Env steps/s (one env; ROLLOUT_BATCH stepped together, one render), policy ms/step with and
     without the KV cache by turn (batch 1, real frames), visual tokens pruning keeps."""
-    rng, moves, sps = np.random.default_rng(cfg.seed), np.array([FORWARD, FORWARD, LEFT, RIGHT]), {}
+    rng = np.random.default_rng(cfg.seed)
+    moves = np.array([FORWARD, FORWARD, LEFT, RIGHT])
+    sps = {}
     for rows in (1, ROLLOUT_BATCH):
         envs = [NavEnv() for _ in range(rows)]
         for i, env in enumerate(envs):  # the houses built before the clock starts
@@ -3282,11 +3286,11 @@ def parse_args(argv=None):
     for flag, f in zip(flags, dataclasses.fields(Config)):  # grouped by the stages that read them
         stages = f.metadata["stages"]
         title = "every stage" if stages == STAGES else ", ".join(stages)
-        group = groups.setdefault(title, p.add_argument_group(f"options of {title}"))
-        group.add_argument(flag, type=f.metadata["parse"],
-                           default=f.default, choices=f.metadata["choices"],
-                           help=f.metadata["help"] if stage in stages + (None,) else
-                           argparse.SUPPRESS)
+        if title not in groups:
+            groups[title] = p.add_argument_group(f"options of {title}")
+        groups[title].add_argument(flag, type=f.metadata["parse"], default=f.default,
+                                   choices=f.metadata["choices"], help=f.metadata["help"]
+                                   if stage in stages + (None,) else argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.smoke:  # the preset's values where the command line gives none
         p.set_defaults(out="runs/smoke", **SMOKE)
@@ -3296,7 +3300,7 @@ def parse_args(argv=None):
     given = {a.split("=")[0] for a in argv}
     unread = [flag for flag, f in zip(flags, dataclasses.fields(Config))
               if flag in given and cfg.stage not in f.metadata["stages"]]
-    if unread:
+    if unread and os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 alone says so
         print(f"note: --stage {cfg.stage} does not read {', '.join(unread)}")
     for flag, f in zip(flags, dataclasses.fields(Config)):  # one clear line, never a traceback
         v, lo, hi = getattr(cfg, f.name), f.metadata["lo"], f.metadata["hi"]
