@@ -15,7 +15,8 @@ imitation warm-up, and HAPO (kernel-regression advantages) with a dual-clip PPO 
     python longnav.py --stage kernels # what each kernel's baseline predicts of the returns
     python longnav.py --stage bench   # env steps/s, KV-cache latency, tokens pruning keeps
     torchrun --nproc-per-node 4 longnav.py --stage rl   # the same on 4 GPUs (sft, rl, eval, table
-                                        # and kernels start min(cores, 4, --batch) ranks: --ranks)
+                                        # and kernels start min(cores, 4) ranks, sft at most its
+                                        # --batch: --ranks)
 
 Reading guide. The method comes first, in the paper's order; a reader who stops at Appendix A has
 read all of it. A line implementing the paper's equation n ends in "# Eq. (n)", the equation
@@ -45,7 +46,7 @@ The method reaches the appendices through these names only: episode, Body, rende
 pretrain_encoder (A); my_share, gather_ranks, all_cat, sum_ranks, broadcast_weights, apply_grads
 (the ranks' shares; the optimiser step, its gradient clipped to norm 1: not in the paper);
 make_demos, digest, save_checkpoint, save_interrupted, load_checkpoint, make_command, start_notes,
-overwrite_note, run_name (files); Progress, log_metrics, RLMeter, scored, evaluate, describe,
+overwrite_note, run_name (files); Progress, log_metrics, RLMeter, scored, held_out, describe,
 instruction_check, report_sft, report_rl (what a run prints).
 """
 import argparse
@@ -1165,7 +1166,7 @@ def stage_rl(cfg, device):
             progress.update(u, SR=rec["sr"], ret=rec["ret"], loss=rec["loss"], kl=rec["kl"],
                             ent=rec["entropy"])
             if cfg.eval_every and u % cfg.eval_every == 0 and u < updates:
-                evals.append(dict(update=u, **evaluate(policy, cfg, f"update {u}")))
+                evals.append(dict(update=u, **summarize(held_out(policy, cfg, f"update {u}"))))
                 log_metrics(metrics, dict(eval=evals[-1]))
     except KeyboardInterrupt:
         save_interrupted(ck_path, policy, opt, cfg, "update", done, stage="rl", start=start)
@@ -2031,15 +2032,20 @@ _interrupted = False  # set by the first Ctrl-C or SIGTERM
 
 def _interrupt(signum, frame):
     """The first Ctrl-C or SIGTERM raises KeyboardInterrupt; a second must not cut the saving
-    short. One a finalizer swallows is raised again at the next progress line."""
+    short (save_interrupted), so it does nothing. One a finalizer swallows is raised again at the
+    next progress line (Progress.update)."""
     global _interrupted
     if not _interrupted:
         _interrupted = True
         raise KeyboardInterrupt
 
 
-def quiet_swallowed_interrupts():
-    """Python need not print an interrupt a finalizer swallows: _interrupt raises it again."""
+def catch_interrupts(sigterm):
+    """Ctrl-C saves what training has, and so does SIGTERM given _interrupt (a program's), not
+    SIG_DFL (a rank's: another rank failed). Python need not print an interrupt a finalizer
+    swallows: Progress.update raises it again."""
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, sigterm)
     hook = sys.unraisablehook
     sys.unraisablehook = lambda u: None if u.exc_type is KeyboardInterrupt else hook(u)
 
@@ -2048,55 +2054,58 @@ def cores():
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def start_rank(device, r, n):
-    """Join the process group (gloo on CPU, nccl on CUDA: one GPU a rank) at the address torchrun
-    or launch set in the environment; rank 0 alone prints."""
+class OneLine(Exception):
+    """A rank's one-line error (its sys.exit), which launch says once, whichever rank saw it first:
+    each rank meets a missing checkpoint, say, and rank 0 may be stopped before it could say it."""
+
+
+@record  # a rank's exception, written where launch (or torchrun) reads it
+def _rank_main(device, fn, args, launched=False):
+    """One rank: it joins the process group (gloo on CPU, nccl on CUDA: one GPU a rank) at the
+    address torchrun or launch set in the environment; rank 0 alone prints."""
+    catch_interrupts(signal.SIG_DFL)
+    r, n = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
     if device.type == "cuda":
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", r)) % torch.cuda.device_count())
     tdist.init_process_group("nccl" if device.type == "cuda" else "gloo", rank=r, world_size=n)
     torch.set_num_threads(max(1, cores() // n))
     if r:
         sys.stdout = sys.stderr = open(os.devnull, "w")
-
-
-@record  # a rank's exception, written where launch (or torchrun) reads it
-def _rank_main(device, fn, args):
-    signal.signal(signal.SIGINT, _interrupt)      # a Ctrl-C: save what training has
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # sent when another rank fails: stop, unsaved
-    quiet_swallowed_interrupts()
-    start_rank(device, int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]))
     try:  # the code's one-line error, or an interrupted run's notice: rank 0's reaches stderr
         return fn(*args)
+    except SystemExit as e:  # under launch, an error is said by launch (an interrupt, by rank 0)
+        if launched and isinstance(e.code, str) and not _interrupted:
+            raise OneLine(e.code) from None
+        raise
     finally:
         tdist.destroy_process_group()
 
 
 def launch(fn, n, *args, device=torch.device("cpu")):
     """fn(*args) on n local ranks, started by torch's elastic launcher (what torchrun runs): every
-    rank's result, or one line for the first failure (exit 1). A failed rank stops the others at
-    once (SIGTERM: no half-trained checkpoint); Ctrl-C reaches each rank as SIGINT, 30 s to save."""
+    rank's result, or one line for the failure it saw first (exit 1). A failed rank stops the
+    others at once (SIGTERM: no half-trained checkpoint); Ctrl-C reaches each rank as SIGINT, and
+    a second one gives them SIGTERM with 30 s to save (save_interrupted ignores it), then SIGKILL."""
     from torch.distributed.launcher.api import LaunchConfig, elastic_launch
     for name in ("torch.distributed.elastic", "torch.multiprocessing"):  # our line, not its logs
         logging.getLogger(name).setLevel(logging.CRITICAL)
     config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=n, rdzv_backend="c10d",
                           rdzv_endpoint="127.0.0.1:0", max_restarts=0, run_id="longnav",
                           signals_to_handle="SIGINT", monitor_interval=0.05)
-    if signal.getsignal(signal.SIGTERM) is _interrupt:  # as a program: SIGTERM saves as Ctrl-C
+    if signal.getsignal(signal.SIGTERM) is _interrupt:  # a program's SIGTERM saves as Ctrl-C;
+        # sent to the ranks too (kill -TERM -PGID, slurm), it stops them unsaved: SIG_DFL there
         signal.signal(signal.SIGTERM, lambda *_: os.kill(os.getpid(), signal.SIGINT))
     try:
-        results = elastic_launch(config, _rank_main)(device, fn, args)
+        results = elastic_launch(config, _rank_main)(device, fn, args, True)
     except SignalException:
         sys.exit(1)  # rank 0 has said where it saved
     except ChildFailedError as e:
-        raised = {r: f.message for r, f in e.failures.items() if isinstance(f.message, dict)}
-        if raised:  # an exception: the rank that raised first, and its message's last line
-            r = min(raised, key=lambda r: e.failures[r].timestamp)
-            kind, _, text = raised[r]["message"].partition(": ")
-            last = (text.strip().splitlines() or [""])[-1]
-            sys.exit(f"error: rank {r} failed: {kind}: {last}")
-        r, f = min(e.failures.items())
-        sys.exit(1 if r == 0 and f.exitcode == 1 else f"error: rank {r} died (exit code "
-                                                      f"{f.exitcode})")
+        r, f = min(e.failures.items())  # torch reports the one it saw first
+        if not isinstance(f.message, dict):  # no exception recorded: killed, or rank 0's notice
+            sys.exit(1 if (r, f.exitcode) == (0, 1) else f"error: rank {r} died (exit {f.exitcode})")
+        kind, _, text = f.message["message"].partition(": ")  # an exception: its last line
+        sys.exit(text if kind == "OneLine" else
+                 f"error: rank {r} failed: {kind}: {(text.strip().splitlines() or [''])[-1]}")
     return [results[r] for r in range(n)]
 
 
@@ -2129,7 +2138,7 @@ def cache_key(code, constants, *settings):
 
 def demos_key(cfg):
     code = WORLD_CODE + (episode, greedy_action, NavEnv, look, Demonstrator, demonstrate,
-                         make_demos, cached_demos)
+                         make_demos)
     constants = WORLD_CONSTANTS + ("CHECK_P", "CHECK_M", "CHECKS", "TRAIN_SEEDS", "DEMO_ARRAYS")
     return cache_key(code, constants, cfg.seed, cfg.demos)
 
@@ -2142,19 +2151,11 @@ def encoder_key(cfg):
 
 
 def make_demos(cfg):
-    """Demonstrations on training houses, generated once (each rank its share) and cached in the
-    run folder under a key of everything they depend on (demos_key)."""
-    seeds = [TRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(cfg.demos)]
+    """Demonstrations on training houses, cached in the run folder under a key of everything they
+    depend on (demos_key); else made, each rank its share: rank 0 receives them all and writes the
+    cache, which the other ranks then read."""
+    path = os.path.join(cfg.out, f"demos-{demos_key(cfg)}.npz")
 
-    def make():  # rank 0 receives them all (it writes the cache), the others None
-        rate = {"success": lambda ds: 100 * np.mean([d["success"] for d in ds])}
-        return shared(demonstrate, seeds, "demos", "demos", everywhere=False, **rate)
-    return cached_demos(os.path.join(cfg.out, f"demos-{demos_key(cfg)}.npz"), make)
-
-
-def cached_demos(path, make):
-    """The demonstrations cached at path, else make() them: rank 0 receives them all and writes
-    the cache, which the other ranks then read."""
     def load():
         z = np.load(path)
         ends = np.cumsum(z["lengths"])
@@ -2168,7 +2169,9 @@ def cached_demos(path, make):
         pass
     except Exception as e:  # a torn or foreign file: make it again
         print(f"demo cache {path} unreadable ({type(e).__name__}); regenerating")
-    demos = make()
+    seeds = [TRAIN_SEEDS + cfg.seed * 10_000_000 + i for i in range(cfg.demos)]
+    rate = {"success": lambda ds: 100 * np.mean([d["success"] for d in ds])}
+    demos = shared(demonstrate, seeds, "demos", "demos", everywhere=False, **rate)  # rank 0's: all
     if rank() == 0:
         lengths = np.array([len(d["actions"]) for d in demos])
         cats = np.array([d["cat"] for d in demos])
@@ -2211,9 +2214,13 @@ def save_atomic(path, write):
     if rank() == 0:
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         tmp = f"{path}.tmp{os.getpid()}"
-        with open(tmp, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as f:
+                write(f)
+            os.replace(tmp, path)
+        finally:  # a write cut off leaves no temporary file either
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(tmp)
 
 
 def digest(state):
@@ -2223,23 +2230,28 @@ def digest(state):
 
 
 def save_checkpoint(path, policy, opt, cfg, **extra):
-    state = dict(model=policy.state_dict(), dims=policy.dims,
-                 encoder=digest(policy.encoder.state_dict()), optimizer=opt.state_dict(),
-                 config=dataclasses.asdict(cfg), **extra)
+    state = dict(model=policy.state_dict(), dims=policy.dims, optimizer=opt.state_dict(),
+                 config=dataclasses.asdict(cfg), **extra)  # model: the frozen encoder's too
     save_atomic(path, lambda f: torch.save(state, f))
 
 
 def save_interrupted(path, policy, opt, cfg, unit, done, **extra):
-    """Save the `done` steps or updates of a stage cut off, marked interrupted, and end the run."""
+    """Save the `done` steps or updates of a stage cut off, marked interrupted, and end the run;
+    a rank ignores the SIGTERM launch sends at a second Ctrl-C until it has saved."""
+    term = signal.signal(signal.SIGTERM, signal.SIG_IGN)
     save_checkpoint(path, policy, opt, cfg, **{unit: done}, interrupted=True, **extra)
+    signal.signal(signal.SIGTERM, term)
     sys.exit(f"\ninterrupted at {unit} {done}: checkpoint saved to {path}")
 
 
 def make_command(path):
-    out = os.path.dirname(path) or "."
-    if os.path.basename(path) == "sft.pt":
+    """What makes the checkpoint at path: --stage sft its sft.pt, --stage rl an rl-*.pt."""
+    out, name = os.path.dirname(path) or ".", os.path.basename(path)
+    if name == "sft.pt":
         return f"python longnav.py --stage sft --out {out}"
-    return f"python longnav.py --stage rl --out {out}, with the options of the run it names"
+    if name.startswith("rl-"):
+        return f"python longnav.py --stage rl --out {out}, with the options of the run it names"
+    return "python longnav.py --stage sft or rl (they write sft.pt and rl-*.pt in --out)"
 
 
 def start_notes(path, ck, cfg):
@@ -2264,11 +2276,6 @@ def load_checkpoint(path, device, make_with):
     except Exception as e:
         sys.exit(f"error: {path} is not a readable longnav checkpoint ({type(e).__name__}: "
                  f"{str(e)[:120]}); delete it and run: {make_with}")
-    fingerprint = digest(policy.encoder.state_dict())
-    if ck.get("encoder") != fingerprint:
-        sys.exit(f"error: the vision encoder in {path} is not the one its policy learned on "
-                 f"(fingerprint {fingerprint}, recorded {ck.get('encoder')}); make it "
-                 f"anew with: {make_with}")
     return policy, ck
 
 
@@ -2381,43 +2388,35 @@ class RLMeter:
     kernels compare without run-to-run noise) and the returns' correlations with step features."""
 
     def __init__(self, cfg):
-        self.cfg = cfg
+        self.cfg, self.records = cfg, []
         self.ve = {k: {b: np.zeros(2) for b in VE_RANGES} for k in KERNELS}  # sums and counts
-        self.corr = {"timestep": [], "distance": []}
         self.seconds = np.zeros(2)  # in rollouts, in all
-        self.sigmas = []  # the training kernel's bandwidth at each update
 
     def record(self, u, buffer, trajs, trained, stats, seconds, t_rollout, sigma):
         """The update's metrics record; trained: the training kernel's (A, G, V) from rl_update,
         sigma its bandwidth (the other Gaussian kernel's too); --sigma auto records it."""
-        cfg = self.cfg
+        cfg, G = self.cfg, trained[1]
         rewards, groups, dists = zip(*buffer)
-        ve_by_kernel = {k: {} for k in KERNELS}
+        ve = {k: {} for k in KERNELS}
         for k in KERNELS:
             est = trained if k == cfg.kernel else hapo_advantages(
                 rewards, groups, len(trajs), k, sigma, cfg.gamma, dists=dists)
             for b, e in value_error(*est[1:]).items():
-                ve_by_kernel[k][b] = float(e.mean()) if len(e) else None
+                ve[k][b] = float(e.mean()) if len(e) else None
                 self.ve[k][b] += e.sum(), len(e)
         self.seconds += t_rollout, seconds
-        self.sigmas.append(sigma)
-        G = trained[1]
-        corr_t = correlation(G, [np.arange(len(g)) for g in G])
-        corr_d = correlation(G, [t["dist"][:-1] for t in trajs])
-        self.corr["timestep"].append(corr_t)
-        self.corr["distance"].append(corr_d)
-        ve = {("ve" if b == "all" else f"ve_{b}"): x for b, x in ve_by_kernel[cfg.kernel].items()}
-        return dict(update=u, episodes=u * ROLLOUT_BATCH,
-                    sr=100 * float(np.mean([t["success"] for t in trajs])),
-                    ret=float(np.mean([t["rewards"].sum() for t in trajs])),
-                    steps=float(np.mean([len(t["actions"]) for t in trajs])),
-                    seconds=round(seconds, 2), rollout_share=round(t_rollout / seconds, 3),
-                    corr_t=corr_t, corr_d=corr_d, **ve, ve_by_kernel=ve_by_kernel,
-                    **({"sigma": sigma_text(sigma)} if cfg.sigma == "auto" else {}),
-                    **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]})
-
-    def correlations(self):
-        return {f: float(np.mean(c)) for f, c in self.corr.items()}
+        self.records.append(dict(
+            update=u, episodes=u * ROLLOUT_BATCH,
+            sr=100 * float(np.mean([t["success"] for t in trajs])),
+            ret=float(np.mean([t["rewards"].sum() for t in trajs])),
+            steps=float(np.mean([len(t["actions"]) for t in trajs])),
+            seconds=round(seconds, 2), rollout_share=round(t_rollout / seconds, 3),
+            corr_t=correlation(G, [np.arange(len(g)) for g in G]),
+            corr_d=correlation(G, [t["dist"][:-1] for t in trajs]),
+            **{("ve" if b == "all" else f"ve_{b}"): x for b, x in ve[cfg.kernel].items()},
+            ve_by_kernel=ve, **({"sigma": sigma_text(sigma)} if cfg.sigma == "auto" else {}),
+            **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}))
+        return self.records[-1]
 
     def value_errors(self):
         """Each kernel's value error over every update's steps."""
@@ -2453,19 +2452,21 @@ def row_label(cfg):
 
 
 def report_rl(cfg, before, after, meter, evals, u, t0, ck_path, metrics):
-    label = row_label(cfg)
+    label, recs = row_label(cfg), meter.records
     print_table([("SFT", before), (label, after)], cfg)
     by_kernel = meter.value_errors()
     print("value error |G - V| of each kernel's baseline on the same buffers (trained with: *):")
     for k, v in by_kernel.items():
         cells = [f"{b} {x:.3f}" if x is not None else f"{b} -" for b, x in v.items()]
         print(f"  {k + (' *' if k == cfg.kernel else ''):<14}" + "  ".join(cells))
-    corr_G = meter.correlations()
+    corr_G = {f: float(np.mean([r[c] for r in recs])) for f, c in (("timestep", "corr_t"),
+                                                                   ("distance", "corr_d"))}
     print(f"correlation of the returns G with the steps taken {corr_G['timestep']:.3f}, with the "
           f"goal's distance {corr_G['distance']:.3f}")
     share = meter.seconds[0] / max(meter.seconds[1], 1e-9)
     print(f"{meter.seconds[1]:.0f} s in updates, {100 * share:.0f} % of it in rollouts")
-    chosen = {sigma_text(s): meter.sigmas.count(s) for s in SIGMA_GRID if s in meter.sigmas}
+    texts = [r["sigma"] for r in recs if "sigma" in r]  # --sigma auto's choices
+    chosen = {s: texts.count(s) for s in map(sigma_text, SIGMA_GRID) if s in texts}
     if cfg.sigma == "auto":
         print("sigma chosen (updates): " + ", ".join(f"{s} ({n})" for s, n in chosen.items()))
     print(f"checkpoint: {ck_path}\nmetrics:    {metrics}")
@@ -2534,11 +2535,6 @@ def held_out(policy, cfg, label):
     return gather_ranks(episodes)
 
 
-def evaluate(policy, cfg, label):
-    """The held-out table."""
-    return summarize(held_out(policy, cfg, label))
-
-
 def mean_and_std(summaries):
     """The mean and standard deviation (n - 1; 0 for one) of summaries' figures, field by field."""
     def each(ms, stat):
@@ -2550,7 +2546,9 @@ def mean_and_std(summaries):
 
 def recorded_eval(policy, stem, cfg, seeds=None):
     """policy's held-out tables under evaluation seeds (default 0..eval_seeds-1), their mean and
-    spread, per-episode figures; a seed stem.eval.json holds for these weights is read back."""
+    spread, per-episode figures; a seed stem.eval.json holds for these weights is read back. A
+    record is keyed by the weights and the settings, not the code (a result, not a cache): after
+    editing the world or the rollout, delete the .eval.json files."""
     seeds = list(range(cfg.eval_seeds)) if seeds is None else seeds
     path = stem + (".long" if cfg.eval_set == "long" else "") + ".eval.json"
     identity = dict(weights=digest(policy.state_dict()), dims=policy.dims,
@@ -2625,14 +2623,12 @@ def overwrite_note(path, cfg, stage):
 
 def run_is_complete(path, cfg, start):
     """Is path the whole run cfg asks for: every update, its options, begun from digest start?"""
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # absent, torn or foreign: train it
-        return False
     mine = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in NOT_TRAINING}
-    theirs = {k: ck.get("config", {}).get(k) for k in mine}
-    whole = ck.get("update") == cfg.episodes // ROLLOUT_BATCH and not ck.get("interrupted")
-    return whole and ck.get("start") == start and mine == theirs
+    with contextlib.suppress(Exception):  # absent, torn or foreign: train it
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+        whole = ck["update"] == cfg.episodes // ROLLOUT_BATCH and not ck.get("interrupted")
+        return whole and ck["start"] == start and mine == {k: ck["config"].get(k) for k in mine}
+    return False
 
 
 def run_summary(stem):
@@ -2658,14 +2654,16 @@ def paired_difference(a, b, rng, n=2000):
     return float(d.mean()), float(lo), float(hi)
 
 
+def md_row(*cells):
+    """A row of a Markdown table (table.md's and kernels.md's)."""
+    return "| " + " | ".join(map(str, cells)) + " |"
+
+
 def table_report(records, summaries, cfg, long):
     """Table IV in one pass over the records: each row over its runs (one run: over its evaluation
     seeds) on both sets; TABLE_PAIRS' differences over the training seeds both rows have (SFT:
     every run's), beyond 200 steps on the long-horizon set; Tab. Horizon and Tab. Feature from the
     RL runs' summary lines. Returns the rows, the pairs and the Markdown."""
-    def md(*cells):
-        return "| " + " | ".join(map(str, cells)) + " |"
-
     def pm(m, s):  # SR and SPL, mean ± standard deviation
         return " / ".join(f"{m[k]:.1f} ± {s[k]:.1f}" for k in ("sr", "spl"))
 
@@ -2680,16 +2678,17 @@ def table_report(records, summaries, cfg, long):
     lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}; the "
              f"long set: {cfg.eval_episodes} held-out episodes beyond 200 steps from "
              f"{LONG_SEEDS}), evaluation seeds 0-{cfg.eval_seeds - 1}; SR / SPL in %, mean ± "
-             f"standard deviation; run min: the wall time of a row's `--stage rl` runs (their "
-             f"two evaluations included).", "", md(*head), md(*["---"] * len(head))]
+             f"standard deviation; run min: a row's `--stage rl` runs' mean wall time (their "
+             f"evaluations included).", "", md_row(*head), md_row(*["---"] * len(head))]
     kernels = " / ".join(kernel_name(k, cfg.sigma) for k in KERNELS)
     horizon = ["", "Tab. Horizon and Tab. Feature: the value error |G - V| of every kernel's "
                "baseline, all computed on the row's own buffers at every update (the trained "
                "kernel's with the run's own estimator, the others with HAPO's leave-one-out; the "
                "smallest in bold), and the returns' correlation with the steps taken and with the "
                "goal's distance; the mean over the row's runs. Sparse rows' returns are on another "
-               "scale.", "", md("row", "runs", f"all steps: {kernels}", "t < 200 (the same order)",
-                                "t >= 200", "corr(G, t) / corr(G, d)"), md(*["---"] * 6)]
+               "scale.", "", md_row("row", "runs", f"all steps: {kernels}",
+                                    "t < 200 (the same order)", "t >= 200",
+                                    "corr(G, t) / corr(G, d)"), md_row(*["---"] * 6)]
     rows = {}
     for label, recs in records.items():
         (m, s), done = spread(recs), [x for x in summaries.get(label, []) if x is not None]
@@ -2697,23 +2696,23 @@ def table_report(records, summaries, cfg, long):
                                long=spread(long[label]) if long.get(label) else None,
                                value_error=None, correlation=None)
         minutes = f"{np.mean(r['seconds']) / 60:.1f}" if done else "-"
-        lines.append(md(label, len(recs), "training seeds" if len(recs) > 1 else
-                        "evaluation seeds", pm(m, s), *(pm(m["bins"][b], s["bins"][b])
-                                                         for b in BINS),
-                        pm(*r["long"]) if r["long"] else "-", minutes))
+        lines.append(md_row(label, len(recs), "training seeds" if len(recs) > 1 else
+                            "evaluation seeds", pm(m, s), *(pm(m["bins"][b], s["bins"][b])
+                                                             for b in BINS),
+                            pm(*r["long"]) if r["long"] else "-", minutes))
         if label not in summaries:  # No Training, SFT: no buffers
             continue
         ve = r["value_error"] = {k: {b: known([x["value_error_by_kernel"][k][b] for x in done])
                                      for b in VE_RANGES} for k in KERNELS}
         corr = r["correlation"] = {f: known([x["return_correlation"][f] for x in done])
-                                   for f in GAUSSIAN}
+                                   for f in ("timestep", "distance")}  # the features t and d
         cells = []
         for b in VE_RANGES:
             least = min([ve[k][b] for k in KERNELS if ve[k][b] is not None], default=None)
             cells.append(" / ".join("-" if ve[k][b] is None else f"**{ve[k][b]:.3f}**"
                                     if ve[k][b] == least else f"{ve[k][b]:.3f}" for k in KERNELS))
-        horizon.append(md(label, len(recs), *cells, " / ".join(
-            "-" if corr[f] is None else f"{corr[f]:+.3f}" for f in GAUSSIAN)))
+        horizon.append(md_row(label, len(recs), *cells, " / ".join(
+            "-" if c is None else f"{c:+.3f}" for c in corr.values())))
 
     def name(row):
         return row if row == "SFT" else row_label(
@@ -2721,7 +2720,8 @@ def table_report(records, summaries, cfg, long):
     paired = {}
     lines += ["", "Paired differences (points; bootstrap 95 % interval over training seeds, "
               "evaluation seeds and episodes):", "",
-              md("comparison", "paired runs", "SR", "SPL", "SR, long set"), md(*["---"] * 5)]
+              md_row("comparison", "paired runs", "SR", "SPL", "SR, long set"),
+              md_row(*["---"] * 5)]
     for a, b in TABLE_PAIRS:
         ours, theirs = (records.get(name(r), []) for r in (a, b))
         ours_far, theirs_far = (long.get(name(r), []) for r in (a, b))
@@ -2741,8 +2741,8 @@ def table_report(records, summaries, cfg, long):
                 x, y = (np.array([[ep[column] for ep in r["per_episode"]] for r in rs[:n]])
                         for rs in pair)
                 p[key] = [100 * d for d in paired_difference(x, y, rng)]
-        lines.append(md(comparison, n, *(f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]"
-                                         if p[k] else "-" for k in ("sr", "spl", "sr_long"))))
+        lines.append(md_row(comparison, n, *(f"{p[k][0]:+.1f} [{p[k][1]:+.1f}, {p[k][2]:+.1f}]"
+                                             if p[k] else "-" for k in ("sr", "spl", "sr_long"))))
     return rows, paired, "\n".join(lines + horizon) + "\n"
 
 
@@ -2756,12 +2756,11 @@ def stage_table(cfg, device):
     sft, ck = load_checkpoint(sft_path, device, make_sft)
     if ck.get("interrupted"):
         sys.exit(f"error: {sft_path} is from an interrupted run; finish it first: {make_sft}")
-    try:
-        made_with = Config(**ck["config"])
+    try:  # the No Training row: the untrained policy sft.pt began from, rebuilt
+        untrained = fresh_policy(Config(**ck["config"]), device, sft.encoder)
     except TypeError:  # options this code does not know
-        sys.exit(f"error: {sft_path} was made by other code; make it anew: {make_sft}")
-    untrained = fresh_policy(made_with, device, sft.encoder)
-    if digest(untrained.state_dict()) != ck.get("start"):
+        untrained = None
+    if untrained is None or digest(untrained.state_dict()) != ck.get("start"):
         sys.exit(f"error: the untrained policy {sft_path} began from cannot be rebuilt (made by "
                  f"other code or options); make it anew: {make_sft}")
     start = digest(sft.state_dict())                  # where every RL run begins
@@ -2885,10 +2884,10 @@ def stage_kernels(cfg, device):
     md = [f"The baselines of {path}'s {len(buf)} rollouts of training houses as one buffer ({far} "
           f"beyond 200 steps): VE, the mean of |G - V|, and R^2 = 1 - mean (G - V)^2 / Var(G) in "
           f"%; in all episodes, and in those of oracle horizon to 200 steps and beyond.", "",
-          "| reward | gamma | baseline | " + " | ".join(f"{h}: VE / R^2" for h in HORIZONS) + " |",
-          "| --- " * 6 + "|"]
-    md += [f"| {r} | {g:g} | {n} | " + " | ".join(f"{e:.3f} / {100 * r2:.1f}" for e, r2 in (
-        figures[r, g, n, h] for h in HORIZONS)) + " |" for r, g in rows for n in names]
+          md_row("reward", "gamma", "baseline", *(f"{h}: VE / R^2" for h in HORIZONS)),
+          md_row(*["---"] * 6)]
+    md += [md_row(r, f"{g:g}", n, *(f"{e:.3f} / {100 * r2:.1f}" for e, r2 in (
+        figures[r, g, n, h] for h in HORIZONS))) for r, g in rows for n in names]
     md = "\n".join(md) + "\n"
     save_atomic(os.path.join(cfg.out, "kernels.md"), lambda f: f.write(md.encode()))
     words = [n.replace("sigma=", "").replace("per-traj", "per-trajectory") for n in names]
@@ -2942,7 +2941,7 @@ def draw_map(house, path, cat, px=20):
     for r, t in enumerate(house.types):
         x0, y0 = (r % house.cols) * ROOM_M, (r // house.cols) * ROOM_M
         room = (xs >= x0) & (xs < x0 + ROOM_M) & (ys >= y0) & (ys < y0 + ROOM_M)
-        img[room] = tint(t)
+        img[room] = TINTS[t]
     cats = [None] * len(house.walls) + [o.cat for o in house.objects]  # None: a wall
     for (x, y, hx, hy), r, c in zip(*house.boxes, cats):
         d = np.hypot(np.maximum(np.abs(xs - x) - hx, 0), np.maximum(np.abs(ys - y) - hy, 0)) - r
@@ -2960,9 +2959,7 @@ def draw_map(house, path, cat, px=20):
     return img
 
 
-def tint(room_type):
-    """A room's colour on the map: its walls' colour, paler."""
-    return 0.45 * np.array(ROOM_TYPES[room_type][0]) + 120
+TINTS = {t: 0.45 * np.array(c[0]) + 120 for t, c in ROOM_TYPES.items()}  # the map's: walls', paler
 
 
 def walked(f):
@@ -3022,8 +3019,8 @@ def beside(*imgs, gap=12, bottom=False):
 
 def plot(title, series, xlabel, ylabel, w=420, h=300):
     """One panel: series of (label, xs, ys, marker), lines (marker 0) or squares of half-width
-    marker in the colour of the line before; the y axis from 0 (or the data's minimum below it) to
-    the maximum, ticks at the ends and middle; the legend below."""
+    marker in the colour of the line before (before any: the last colour); the y axis from 0 (or
+    the data's minimum below it) to the maximum, ticks at the ends and middle; the legend below."""
     img = np.full((h, w, 3), 255, np.uint8)
     x0, x1, y0, y1 = 56, w - 12, 22, h - 34                    # the plot box, in pixels
     xs = np.concatenate([s[1] for s in series]).astype(float)
@@ -3183,7 +3180,7 @@ def stage_show(cfg, device):
         print(f"no checkpoint in {cfg.out}: the demonstrator alone (--stage sft makes sft.pt)")
     print(f"episode {cfg.seed}: find a {category} in a {h.rows}x{h.cols} house; oracle horizon "
           f"{d['oracle']} ({horizon_bin(d['oracle'])})")
-    legend = [(t, tint(t)) for t in dict.fromkeys(h.types)] + [
+    legend = [(t, TINTS[t]) for t in dict.fromkeys(h.types)] + [
         (f"target {category}: ringed", (255,) * 3), ("start", (0,) * 3), ("end", (255,) * 3),
         ("first steps", walked(0)), ("last steps", walked(1))]
     maps = []
@@ -3275,22 +3272,23 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else argv
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=HelpFormatter)
-    pre = argparse.ArgumentParser(add_help=False)  # --stage X --help: the options X reads
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], allow_abbrev=False,
+                                formatter_class=HelpFormatter)  # whole names: the note reads them
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)  # --stage X --help: X's own
     pre.add_argument("--stage")
     stage = pre.parse_known_args(argv)[0].stage
     p.add_argument("--smoke", action="store_true", help="sft, rl, eval, show small enough for a "
                    "class (fewer demonstrations, views, steps, episodes: SMOKE), into runs/smoke")
-    groups, flags = {}, ["--" + f.name.replace("_", "-") for f in dataclasses.fields(Config)]
-    for flag, f in zip(flags, dataclasses.fields(Config)):  # grouped by the stages that read them
-        stages = f.metadata["stages"]
-        title = "every stage" if stages == STAGES else ", ".join(stages)
+    fields, groups = dataclasses.fields(Config), {}
+    flag = {f.name: "--" + f.name.replace("_", "-") for f in fields}
+    for f in fields:  # grouped by the stages that read them
+        m = f.metadata
+        title = "every stage" if m["stages"] == STAGES else ", ".join(m["stages"])
         if title not in groups:
             groups[title] = p.add_argument_group(f"options of {title}")
-        groups[title].add_argument(flag, type=f.metadata["parse"], default=f.default,
-                                   choices=f.metadata["choices"], help=f.metadata["help"]
-                                   if stage in stages + (None,) else argparse.SUPPRESS)
+        groups[title].add_argument(flag[f.name], type=m["parse"], default=f.default,
+                                   choices=m["choices"], help=m["help"]
+                                   if stage in m["stages"] + (None,) else argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.smoke:  # the preset's values where the command line gives none
         p.set_defaults(out="runs/smoke", **SMOKE)
@@ -3298,18 +3296,16 @@ def parse_args(argv=None):
     del args.smoke
     cfg = Config(**vars(args))
     given = {a.split("=")[0] for a in argv}
-    unread = [flag for flag, f in zip(flags, dataclasses.fields(Config))
-              if flag in given and cfg.stage not in f.metadata["stages"]]
+    unread = [flag[f.name] for f in fields
+              if flag[f.name] in given and cfg.stage not in f.metadata["stages"]]
     if unread and os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 alone says so
         print(f"note: --stage {cfg.stage} does not read {', '.join(unread)}")
-    for flag, f in zip(flags, dataclasses.fields(Config)):  # one clear line, never a traceback
+    for f in fields:  # one clear line, never a traceback
         v, lo, hi = getattr(cfg, f.name), f.metadata["lo"], f.metadata["hi"]
-        if v == "auto":  # --sigma auto
-            continue
         if isinstance(v, float) and not math.isfinite(v):
-            p.error(f"{flag} {v} must be a finite number")
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            p.error(f"{flag} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
+            p.error(f"{flag[f.name]} {v} must be a finite number")
+        if v != "auto" and (lo is not None and v < lo or hi is not None and v > hi):  # auto: sigma
+            p.error(f"{flag[f.name]} {v} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
     if cfg.sigma == "auto" and (cfg.kernel not in GAUSSIAN or cfg.stage in ("table", "kernels")):
         p.error("--sigma auto chooses the bandwidth of an rl run's Gaussian kernel (--kernel "
                 "timestep or distance); the table's and kernels' rows take a number")
@@ -3321,7 +3317,7 @@ def parse_args(argv=None):
     if IMG_W % cfg.strips or (IMG_W // cfg.strips) % 4:
         p.error(f"--strips {cfg.strips} must cut the {IMG_W} columns into strips of a multiple of "
                 f"4 columns (the encoder's 4 x 4 patches): 1, 2, 4, 8 or 16")
-    if cfg.ranks > cfg.batch:
+    if cfg.stage == "sft" and cfg.ranks > cfg.batch:
         p.error(f"--ranks {cfg.ranks} needs --batch of at least as many trajectories "
                 f"(got {cfg.batch})")
     return cfg
@@ -3361,21 +3357,18 @@ def main(argv=None):
         os.remove(probe)
     except OSError as e:
         sys.exit(f"error: cannot write to the run folder --out {cfg.out} ({e.strerror})")
-    if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (the stages)
-        signal.signal(signal.SIGINT, _interrupt)
-        signal.signal(signal.SIGTERM, _interrupt)
-        quiet_swallowed_interrupts()
+    # the ranks split an update's trajectories: a PPO minibatch, or sft's --batch
+    most = min(PPO_BATCH, cfg.batch) if cfg.stage == "sft" else PPO_BATCH
     if "WORLD_SIZE" in os.environ:  # started by torchrun, one process a rank
         world_size = int(os.environ["WORLD_SIZE"])
-        most = min(PPO_BATCH, cfg.batch)
         if not 1 <= world_size <= most:
-            sys.exit(f"error: {world_size} ranks; an update splits {most} trajectories (a PPO "
-                     f"minibatch of {PPO_BATCH}, an imitation --batch of {cfg.batch}), so at "
-                     f"most that many")
+            sys.exit(f"error: {world_size} ranks; --stage {cfg.stage} splits {most} trajectories "
+                     f"an update (a PPO minibatch; sft: its --batch), so at most that many")
         gpu_a_rank(device, int(os.environ.get("LOCAL_WORLD_SIZE", world_size)))
         return _rank_main(device, run_stage, (cfg, device))  # a rank as launch starts one
-    n = cfg.ranks or (torch.cuda.device_count() if device.type == "cuda" else cores())
-    n = min(n, PPO_BATCH, cfg.batch)
+    if argv is None:  # as a program: Ctrl-C and SIGTERM both save what training has (the stages;
+        catch_interrupts(_interrupt)  # a torchrun rank's own: Ctrl-C alone, see _rank_main)
+    n = min(cfg.ranks or (torch.cuda.device_count() if device.type == "cuda" else cores()), most)
     if cfg.stage in TRAINERS and n > 1:
         gpu_a_rank(device, n)
         return launch(run_stage, n, cfg, device, device=device)[0]

@@ -17,6 +17,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 import zlib
 from collections import deque
 
@@ -1317,11 +1318,12 @@ def test_eval_every_scores_the_policy_of_that_update(sft_run, tmp_path, monkeypa
             recs = [json.loads(x) for x in f]
         return recs, {k: v for k, v in recs[0].items() if k not in ("seconds", "rollout_share")}
     scored = {}                                              # label: the weights it scored
-    real = L.evaluate
-    def evaluate(policy, cfg, label):
-        scored[label] = L.digest(policy.state_dict())
+    real = L.held_out
+    def held_out(policy, cfg, label):
+        if label.startswith("update"):                       # --eval-every's, not the records'
+            scored[label] = L.digest(policy.state_dict())
         return real(policy, cfg, label)
-    monkeypatch.setattr(L, "evaluate", evaluate)
+    monkeypatch.setattr(L, "held_out", held_out)
     two = L.main(rl + ["--episodes", "32", "--eval-every", "1"])
     recs, update = first_update()
     assert [r["eval"] for r in recs if "eval" in r] == two["evals"]
@@ -1936,9 +1938,7 @@ def test_each_setting_a_cache_depends_on_changes_its_key_and_no_other_does(monke
     assert L.demos_key(cfg) != before
 
 
-def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(
-    sft_run, tmp_path, capsys
-):
+def test_a_torn_encoder_cache_is_made_again(sft_run, tmp_path, capsys):
     out, _ = sft_run
     [cache] = [f for f in os.listdir(out) if f.startswith("encoder-")]
     cfg = L.parse_args(["--out", str(tmp_path)] + TINY)
@@ -1948,14 +1948,6 @@ def test_a_torn_encoder_cache_is_made_again_and_a_foreign_encoder_refused(
     state = _encoder_weights(os.path.join(out, cache), prefix="")
     # the same seed: the same encoder
     assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in state.items())
-    ck = torch.load(os.path.join(out, "sft.pt"), weights_only=True)
-    # an encoder it never learned on
-    ck["model"]["encoder.patch.bias"] += 0.01
-    torch.save(ck, tmp_path / "sft.pt")
-    with pytest.raises(
-        SystemExit, match="vision encoder in .* is not the one its policy learned on.*--stage sft"
-    ):
-        L.main(["--stage", "rl", "--out", str(tmp_path), "--device", "cpu", "--ranks", "1"])
 
 
 # ------------------------------------------------------------ ranks and interrupts
@@ -2142,7 +2134,7 @@ def test_torchrun_ranks_train_what_one_process_trains(sft_run, tmp_path, monkeyp
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
     for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         monkeypatch.setenv(k, env(0, 5)[k])           # in this process: it ends before a rank
-    monkeypatch.setattr(L, "start_rank", lambda *a: pytest.fail("a rank of 5 was started"))
+    monkeypatch.setattr(L, "_rank_main", lambda *a: pytest.fail("a rank of 5 was started"))
     capsys.readouterr()
     with pytest.raises(SystemExit) as five:
         L.main(argv[2:])
@@ -2189,6 +2181,56 @@ def test_ctrl_c_saves_a_loadable_checkpoint(sft_run, tmp_path, stage, ranks):
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
 
 
+def test_a_second_ctrl_c_does_not_cut_a_ranks_save_short(tmp_path):
+    """At a second Ctrl-C the launcher sends its ranks SIGTERM, which a rank does not handle
+    (SIG_DFL: a sibling failed, stop unsaved); save_interrupted ignores it until it has saved."""
+    code = f"""if True:
+        import os, signal, sys, torch
+        sys.path.insert(0, {os.path.dirname(L.__file__)!r})
+        import longnav as L
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)                # as in a rank
+        real = L.save_checkpoint
+        def save(*a, **k):
+            os.kill(os.getpid(), signal.SIGTERM)                     # the launcher's, mid-save
+            real(*a, **k)
+        L.save_checkpoint = save
+        c = L.Config()
+        policy = L.Policy(c.d_model, c.layers, c.heads, c.strips)
+        opt = torch.optim.Adam(policy.parameters())
+        L.save_interrupted({str(tmp_path / "rl.pt")!r}, policy, opt, c, "update", 3)"""
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, (p.returncode, p.stderr)               # -15: killed mid-save
+    assert p.stderr.strip() == f"interrupted at update 3: checkpoint saved to {tmp_path}/rl.pt"
+    ck = torch.load(tmp_path / "rl.pt", weights_only=True)
+    assert ck["update"] == 3 and ck["interrupted"]
+
+
+def test_a_write_cut_off_keeps_the_old_file_and_leaves_no_temporary_one(tmp_path):
+    path = tmp_path / "sft.pt"
+    path.write_bytes(b"the earlier run's")
+
+    def write(f):
+        f.write(b"half")
+        raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        L.save_atomic(str(path), write)
+    assert os.listdir(tmp_path) == ["sft.pt"] and path.read_bytes() == b"the earlier run's"
+
+
+def _each_rank_exits(out):  # every rank meets the same one-line error, rank 1 first
+    if L.rank() == 0:
+        time.sleep(5)
+    sys.exit(f"error: nothing to read in {out}")
+
+
+def test_an_error_every_rank_meets_is_said_once_whichever_rank_says_it_first(tmp_path):
+    """A missing checkpoint, say: each rank exits with the same line; rank 0, stopped before it
+    could say it, does not make it a dead rank's."""
+    with pytest.raises(SystemExit) as e:
+        _launch(_each_rank_exits, 2, str(tmp_path))
+    assert e.value.code == f"error: nothing to read in {tmp_path}"
+
+
 def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_progress_line(monkeypatch):
     """A signal can arrive while pymunk frees a space (a finalizer: Python prints the exception
     and goes on); the run must still stop, and a second signal must not cut its saving short."""
@@ -2196,7 +2238,8 @@ def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_progress_line(m
     swallowed = []
     monkeypatch.setattr(sys, "unraisablehook", lambda u: swallowed.append(u.exc_type))
 
-    L.quiet_swallowed_interrupts()                    # as a program or a rank: not printed
+    monkeypatch.setattr(signal, "signal", lambda *a: None)  # this process's handlers stay
+    L.catch_interrupts(signal.SIG_DFL)                # as a program or a rank: not printed
 
     class Freed:
         def __del__(self):
@@ -2629,6 +2672,14 @@ def test_the_table_resumes_run_by_run(sft_run, tmp_path, monkeypatch, capsys):
     for label in ("HAPO (sigma=30)", "HAPO (sigma=inf)"):
         ve = [x["rows"][label]["value_error"] for x in (first, fourth)]
         assert ve[0] == ve[1] and ve[0]["timestep"]["all"] > 0
+    calls.clear()
+    # begun from another sft.pt, trained with another --rl-lr: trained anew, each
+    for key, value in (("start", "another"), ("config", dict(ck["config"], rl_lr=0.5))):
+        ck = torch.load(tmp_path / "rl-constant.pt", weights_only=True)
+        ck[key] = value
+        torch.save(ck, tmp_path / "rl-constant.pt")
+        L.main(argv)
+    assert [(c.kernel, c.seed) for c in calls] == [("constant", 0)] * 2
 
 
 # ------------------------------------------------------------ checkpoints and the CLI
@@ -2642,6 +2693,10 @@ def test_missing_and_corrupt_checkpoints_are_one_clear_line(tmp_path):
     with pytest.raises(SystemExit, match="no checkpoint at .*rl-distance-s30.pt; make it with: "
                                          "python longnav.py --stage rl --out "):
         L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", rl, "--ranks", "1"])
+    mine = str(tmp_path / "best.pt")                          # a name neither stage writes
+    with pytest.raises(SystemExit, match=r"no checkpoint at .*best.pt; make it with: python "
+                                         r"longnav.py --stage sft or rl \(they write sft.pt"):
+        L.main(["--stage", "eval", "--out", str(tmp_path), "--checkpoint", mine, "--ranks", "1"])
 
 
 def test_more_ranks_than_gpus_is_one_clear_line(tmp_path, monkeypatch):
@@ -2650,7 +2705,7 @@ def test_more_ranks_than_gpus_is_one_clear_line(tmp_path, monkeypatch):
     monkeypatch.setattr(L, "pick_device", lambda name: torch.device("cuda"))
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     monkeypatch.setattr(L, "launch", lambda *a, **k: pytest.fail("ranks were started"))
-    monkeypatch.setattr(L, "start_rank", lambda *a: pytest.fail("a rank was started"))
+    monkeypatch.setattr(L, "_rank_main", lambda *a: pytest.fail("a rank was started"))
     argv = ["--stage", "rl", "--out", str(tmp_path), "--device", "cuda"]
     with pytest.raises(SystemExit, match="^error: 2 ranks on CUDA need a GPU each; torch sees 1"):
         L.main(argv + ["--ranks", "2"])
@@ -2694,12 +2749,27 @@ def test_a_stage_says_when_its_start_is_not_what_it_expects(capsys):
         (["--sigma", "nan"], "finite"),
         (["--sigma", "1e200"], "out of range"),
         (["--lr", "inf"], "finite"),
+        (["--stage", "show", "--train-se", "5"], "unrecognized"),  # no note for an abbreviation
+        (["--ranks", "2", "--batch", "1"], "needs --batch of at least"),
     ],
 )
 def test_bad_options_give_a_clear_error(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         L.parse_args(argv)
     assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_only_imitation_ranks_are_bounded_by_its_batch(tmp_path, monkeypatch):
+    """--batch is imitation's: rl and the other stages split a PPO minibatch among at most 4."""
+    started = []
+    monkeypatch.setattr(L, "launch", lambda fn, n, *a, **k: started.append(n) or [None])
+    monkeypatch.setattr(L, "cores", lambda: 8)
+    for stage in ("sft", "rl", "eval"):
+        L.main(["--stage", stage, "--out", str(tmp_path), "--batch", "2", "--device", "cpu"])
+    assert started == [2, 4, 4]
+    L.main(["--stage", "rl", "--out", str(tmp_path), "--batch", "1", "--ranks", "3", "--device",
+            "cpu"])
+    assert started[-1] == 3
 
 
 # what each stage reads beyond --stage, --out, --seed, --device, --delta and --smoke (the paper's
@@ -2719,9 +2789,11 @@ READS = {"sft": MODEL | {"--views", "--pretrain-steps", "--demos", "--sft-steps"
 
 
 @pytest.mark.parametrize("stage", sorted(READS))
-def test_help_shows_each_stage_the_options_it_reads_and_a_note_names_the_rest(stage, capsys):
+def test_help_shows_each_stage_the_options_it_reads_and_a_note_names_the_rest(stage, capsys,
+                                                                               monkeypatch):
     """--stage X --help lists what X reads, and nothing else; an option X does not read is taken
-    with one note naming it; --help lists everything under the stages that read it."""
+    with one note naming it (under torchrun, by rank 0 alone); --help lists everything under the
+    stages that read it."""
     with pytest.raises(SystemExit):
         L.main(["--stage", stage, "--help"])
     shown = set(re.findall(r"^  (--[a-z-]+)", capsys.readouterr().out, re.M))
@@ -2732,6 +2804,10 @@ def test_help_shows_each_stage_the_options_it_reads_and_a_note_names_the_rest(st
     order = [f"--{f.name.replace('_', '-')}" for f in dataclasses.fields(L.Config)]
     named = ", ".join(sorted(unread, key=order.index))
     assert capsys.readouterr().out == f"note: --stage {stage} does not read {named}\n"
+    monkeypatch.setenv("RANK", "1")                           # torchrun's other ranks: silent
+    L.parse_args(argv)
+    assert capsys.readouterr().out == ""
+    monkeypatch.delenv("RANK")
     with pytest.raises(SystemExit):
         L.main(["--help"])
     out = capsys.readouterr().out
