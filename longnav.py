@@ -110,8 +110,9 @@ class Config:
     """Every option of every stage, each with the stages that read it (--stage X --help)."""
     stage: str = _opt("sft", "what to run", choices=STAGES)
     out: str = _opt("runs", "run folder: demos, checkpoints, metrics, pictures")
-    seed: int = _opt(0, "an sft or rl run's seed (data, weights, draws, evaluation); table: the "
-                        "bootstrap's (runs take training seeds 0..K-1); show: the episode", lo=0)
+    seed: int = _opt(0, "sft: data, weights, draws; rl: draws (weights: sft.pt's); both: the "
+                        "evaluation seed; table: the bootstrap (runs take seeds 0..K-1); show: the "
+                        "episode", ("show", "bench", "sft", "rl", "table", "kernels"), lo=0)
     device: str = _opt("auto", "auto (CUDA when present), cpu or cuda",
                        choices=("auto", "cpu", "cuda"))
     delta: float = _opt(0.995, "pruning: a visual token is kept if its max cosine < delta (1: all)",
@@ -721,7 +722,7 @@ def kernel_features(kernel, sigma, lens, groups=None, dists=None):
     """f(s_t) of every step of trajectories of lengths `lens` as an integer bin, and K tabulated
     over the bins (Eq. 4, 9). Gaussian (Eq. 9): the time step t (`timestep`, the paper's) or the
     steps still to walk, round(d_t / STEP_M) from the geodesic distances `dists` (`distance`);
-    `trajectory`: the episode in `groups` (GRPO's group); `constant`: one bin (sigma = inf)."""
+    `trajectory`: the episode in `groups` (GRPO's groups); `constant`: one bin (sigma = inf)."""
     if kernel in GAUSSIAN:
         if kernel == "timestep":
             feat = [np.arange(n) for n in lens]
@@ -822,9 +823,10 @@ def auto_sigma(rewards, groups, kernel, gamma, dists=None):
 
 
 # The special cases the tests prove: REINFORCE++ is hapo_advantages with the constant kernel and
-# no leave-one-out; GRPO scores each trajectory once (baseline(outcome=True)) with the trajectory
-# kernel, no leave-one-out, and standardises per group (group_standardise); RLOO is the same with
-# leave-one-out and no normalisation.
+# no leave-one-out; GRPO, on an outcome reward at gamma = 1, scores each trajectory once
+# (baseline(outcome=True)) with the trajectory kernel, no leave-one-out, and standardises per group
+# (group_standardise); RLOO is the same with leave-one-out and no normalisation. Neither has a
+# --kernel of its own: --kernel trajectory is per step, leave-one-out and whitened.
 def group_standardise(A, groups):
     """GRPO's normalisation: per group, (A - mean) / (std + 1e-6), unbiased std, each trajectory
     once. Unlike verl, a trajectory alone in its group keeps its A, which without leave-one-out
@@ -2083,9 +2085,9 @@ def _rank_main(device, fn, args, launched=False):
 
 def launch(fn, n, *args, device=torch.device("cpu")):
     """fn(*args) on n local ranks, started by torch's elastic launcher (what torchrun runs): every
-    rank's result, or one line for the failure it saw first (exit 1). A failed rank stops the
-    others at once (SIGTERM: no half-trained checkpoint); Ctrl-C reaches each rank as SIGINT, and
-    a second one gives them SIGTERM with 30 s to save (save_interrupted ignores it), then SIGKILL."""
+    rank's result, or one line for the first failure (exit 1). A failed rank stops the others at
+    once (SIGTERM: no half-trained checkpoint); Ctrl-C reaches each rank as SIGINT, a second one
+    SIGTERM with 30 s to save (save_interrupted ignores it), then SIGKILL."""
     from torch.distributed.launcher.api import LaunchConfig, elastic_launch
     for name in ("torch.distributed.elastic", "torch.multiprocessing"):  # our line, not its logs
         logging.getLogger(name).setLevel(logging.CRITICAL)
@@ -2100,9 +2102,10 @@ def launch(fn, n, *args, device=torch.device("cpu")):
     except SignalException:
         sys.exit(1)  # rank 0 has said where it saved
     except ChildFailedError as e:
-        r, f = min(e.failures.items())  # torch reports the one it saw first
+        r, f = min(e.failures.items())  # the ranks torch saw fail first, not those it stopped
         if not isinstance(f.message, dict):  # no exception recorded: killed, or rank 0's notice
-            sys.exit(1 if (r, f.exitcode) == (0, 1) else f"error: rank {r} died (exit {f.exitcode})")
+            died = f"error: rank {r} died (exit {f.exitcode})"
+            sys.exit(1 if (r, f.exitcode) == (0, 1) else died)
         kind, _, text = f.message["message"].partition(": ")  # an exception: its last line
         sys.exit(text if kind == "OneLine" else
                  f"error: rank {r} failed: {kind}: {(text.strip().splitlines() or [''])[-1]}")
@@ -2548,7 +2551,8 @@ def recorded_eval(policy, stem, cfg, seeds=None):
     """policy's held-out tables under evaluation seeds (default 0..eval_seeds-1), their mean and
     spread, per-episode figures; a seed stem.eval.json holds for these weights is read back. A
     record is keyed by the weights and the settings, not the code (a result, not a cache): after
-    editing the world or the rollout, delete the .eval.json files."""
+    editing the world or the rollout, delete the .eval.json files. One record a file: a rollout
+    under other settings (--eval-episodes, --delta) replaces it."""
     seeds = list(range(cfg.eval_seeds)) if seeds is None else seeds
     path = stem + (".long" if cfg.eval_set == "long" else "") + ".eval.json"
     identity = dict(weights=digest(policy.state_dict()), dims=policy.dims,

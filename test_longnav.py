@@ -2772,10 +2772,11 @@ def test_only_imitation_ranks_are_bounded_by_its_batch(tmp_path, monkeypatch):
     assert started[-1] == 3
 
 
-# what each stage reads beyond --stage, --out, --seed, --device, --delta and --smoke (the paper's
-# two stages' options, the evaluation's, the table's RL runs', whose kernel, reward and seed the
-# table sets itself, the kernels' buffer's, and the model bench times where there is no sft.pt)
-EVERY = {"--stage", "--out", "--seed", "--device", "--delta", "--smoke"}
+# what each stage reads beyond --stage, --out, --device, --delta and --smoke (the paper's two
+# stages' options, the evaluation's, the table's RL runs', whose kernel, reward and seed the table
+# sets itself, the kernels' buffer's, and the model bench times where there is no sft.pt); every
+# stage but eval, whose seeds are --eval-seeds, reads --seed too
+EVERY = {"--stage", "--out", "--device", "--delta", "--smoke"}
 MODEL = {"--d-model", "--layers", "--heads", "--strips"}
 RL_RUN = {"--episodes", "--sigma", "--gamma", "--group-size", "--rl-lr", "--ppo-epochs",
           "--eval-every", "--eval-episodes", "--ranks"}
@@ -2786,6 +2787,8 @@ READS = {"sft": MODEL | {"--views", "--pretrain-steps", "--demos", "--sft-steps"
          "eval": {"--eval-seeds", "--eval-set", "--checkpoint", "--eval-episodes", "--ranks"},
          "kernels": {"--checkpoint", "--group-size", "--sigma", "--ranks"}, "show": set(),
          "bench": MODEL}
+READS = {stage: reads | ({"--seed"} if stage != "eval" else set())
+         for stage, reads in READS.items()}
 
 
 @pytest.mark.parametrize("stage", sorted(READS))
