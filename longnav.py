@@ -823,10 +823,9 @@ def auto_sigma(rewards, groups, kernel, gamma, dists=None):
 
 
 # The special cases the tests prove: REINFORCE++ is hapo_advantages with the constant kernel and
-# no leave-one-out; GRPO, on an outcome reward at gamma = 1, scores each trajectory once
-# (baseline(outcome=True)) with the trajectory kernel, no leave-one-out, and standardises per group
-# (group_standardise); RLOO is the same with leave-one-out and no normalisation. Neither has a
-# --kernel of its own: --kernel trajectory is per step, leave-one-out and whitened.
+# no leave-one-out; GRPO (outcome reward, gamma = 1) scores a trajectory once (outcome=True) with
+# the trajectory kernel, no leave-one-out, standardised per group (group_standardise); RLOO, with
+# leave-one-out, unnormalised. Neither is a --kernel (trajectory's is per step, LOO, whitened).
 def group_standardise(A, groups):
     """GRPO's normalisation: per group, (A - mean) / (std + 1e-6), unbiased std, each trajectory
     once. Unlike verl, a trajectory alone in its group keeps its A, which without leave-one-out
