@@ -112,7 +112,7 @@ class Config:
     out: str = _opt("runs", "run folder: demos, checkpoints, metrics, pictures")
     seed: int = _opt(0, "sft: data, weights, draws; rl: draws (weights: sft.pt's); both: the "
                         "evaluation seed; table: the bootstrap (runs take seeds 0..K-1); show: the "
-                        "episode", ("show", "bench", "sft", "rl", "table", "kernels"), lo=0)
+                        "episode", tuple(s for s in STAGES if s != "eval"), lo=0)
     device: str = _opt("auto", "auto (CUDA when present), cpu or cuda",
                        choices=("auto", "cpu", "cuda"))
     delta: float = _opt(0.995, "pruning: a visual token is kept if its max cosine < delta (1: all)",
@@ -722,7 +722,7 @@ def kernel_features(kernel, sigma, lens, groups=None, dists=None):
     """f(s_t) of every step of trajectories of lengths `lens` as an integer bin, and K tabulated
     over the bins (Eq. 4, 9). Gaussian (Eq. 9): the time step t (`timestep`, the paper's) or the
     steps still to walk, round(d_t / STEP_M) from the geodesic distances `dists` (`distance`);
-    `trajectory`: the episode in `groups` (GRPO's groups); `constant`: one bin (sigma = inf)."""
+    `trajectory`: the episode in `groups` (GRPO's group); `constant`: one bin (sigma = inf)."""
     if kernel in GAUSSIAN:
         if kernel == "timestep":
             feat = [np.arange(n) for n in lens]
