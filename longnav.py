@@ -2674,9 +2674,11 @@ def table_report(records, summaries, cfg, long):
         return mean_and_std([r["mean"] for r in recs]) if len(recs) > 1 else (
             recs[0]["mean"], recs[0]["std"])
 
-    def known(xs):
+    def known(xs):  # the runs' figures where known: their mean, and ± their n - 1 spread (2+)
         xs = [x for x in xs if x is not None]
-        return float(np.mean(xs)) if xs else None
+        if not xs:
+            return None, ""
+        return float(np.mean(xs)), f" ± {np.std(xs, ddof=1):.3f}" if len(xs) > 1 else ""
     head = ("row", "runs", "± over", "SR / SPL", "<50", "50-200", ">200", "long set", "run min")
     lines = [f"Held-out houses (episodes {EVAL_SEEDS}-{EVAL_SEEDS + cfg.eval_episodes - 1}; the "
              f"long set: {cfg.eval_episodes} held-out episodes beyond 200 steps from "
@@ -2688,10 +2690,10 @@ def table_report(records, summaries, cfg, long):
                "baseline, all computed on the row's own buffers at every update (the trained "
                "kernel's with the run's own estimator, the others with HAPO's leave-one-out; the "
                "smallest in bold), and the returns' correlation with the steps taken and with the "
-               "goal's distance; the mean over the row's runs. Sparse rows' returns are on another "
-               "scale.", "", md_row("row", "runs", f"all steps: {kernels}",
-                                    "t < 200 (the same order)", "t >= 200",
-                                    "corr(G, t) / corr(G, d)"), md_row(*["---"] * 6)]
+               "goal's distance; the mean over the row's runs ± their standard deviation. Sparse "
+               "rows' returns are on another scale.", "",
+               md_row("row", "runs", f"all steps: {kernels}", "t < 200 (the same order)",
+                      "t >= 200", "corr(G, t) / corr(G, d)"), md_row(*["---"] * 6)]
     rows = {}
     for label, recs in records.items():
         (m, s), done = spread(recs), [x for x in summaries.get(label, []) if x is not None]
@@ -2705,17 +2707,19 @@ def table_report(records, summaries, cfg, long):
                             pm(*r["long"]) if r["long"] else "-", minutes))
         if label not in summaries:  # No Training, SFT: no buffers
             continue
-        ve = r["value_error"] = {k: {b: known([x["value_error_by_kernel"][k][b] for x in done])
-                                     for b in VE_RANGES} for k in KERNELS}
-        corr = r["correlation"] = {f: known([x["return_correlation"][f] for x in done])
-                                   for f in ("timestep", "distance")}  # the features t and d
+        ve = {k: {b: known([x["value_error_by_kernel"][k][b] for x in done]) for b in VE_RANGES}
+              for k in KERNELS}
+        corr = {f: known([x["return_correlation"][f] for x in done])
+                for f in ("timestep", "distance")}  # the features t and d
+        r["value_error"] = {k: {b: ve[k][b][0] for b in VE_RANGES} for k in KERNELS}
+        r["correlation"] = {f: c[0] for f, c in corr.items()}
         cells = []
         for b in VE_RANGES:
-            least = min([ve[k][b] for k in KERNELS if ve[k][b] is not None], default=None)
-            cells.append(" / ".join("-" if ve[k][b] is None else f"**{ve[k][b]:.3f}**"
-                                    if ve[k][b] == least else f"{ve[k][b]:.3f}" for k in KERNELS))
+            least = min([ve[k][b][0] for k in KERNELS if ve[k][b][0] is not None], default=None)
+            cells.append(" / ".join("-" if m is None else f"**{m:.3f}**{s}" if m == least else
+                                    f"{m:.3f}{s}" for m, s in (ve[k][b] for k in KERNELS)))
         horizon.append(md_row(label, len(recs), *cells, " / ".join(
-            "-" if c is None else f"{c:+.3f}" for c in corr.values())))
+            "-" if m is None else f"{m:+.3f}{s}" for m, s in corr.values())))
 
     def name(row):
         return row if row == "SFT" else row_label(

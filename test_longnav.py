@@ -2418,13 +2418,13 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     long = {k: [_synthetic_record(rng, 0.2 + i / 10, n=40) for _ in v]
             for i, (k, v) in enumerate(records.items())}            # the long-horizon set's
 
-    def summary(seconds, ve_timestep_far):  # an RL run's metrics summary line
-        ve = {k: {"all": 1.0 + i / 10, "t<200": 1.0 + i / 10, "t>=200": 1.0 + i / 10}
+    def summary(seconds, ve_timestep_far, shift):  # an RL run's metrics summary line
+        ve = {k: {b: 1.0 + i / 10 + shift for b in ("all", "t<200", "t>=200")}
               for i, k in enumerate(L.KERNELS)}
         ve["timestep"]["t>=200"] = ve_timestep_far
         return dict(stage="rl", seconds=seconds, value_error_by_kernel=ve,
-                    return_correlation=dict(timestep=-0.2, distance=0.1))
-    summaries = {"HAPO (sigma=30)": [summary(60, 0.5), summary(120, None)],
+                    return_correlation=dict(timestep=-0.2 - shift, distance=0.1))
+    summaries = {"HAPO (sigma=30)": [summary(60, 0.5, 0.0), summary(120, None, 0.2)],
                  "HAPO (sigma=inf)": [None]}                         # a run without its summary
     cfg = L.parse_args([])
     rows, paired, md = L.table_report(records, summaries, cfg, long)
@@ -2464,14 +2464,16 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     assert unscored[0]["SFT"]["long"] is None
     assert unscored[1]["HAPO (sigma=30) - SFT"]["sr_long"] is None
     ve = rows["HAPO (sigma=30)"]["value_error"]
-    assert ve["timestep"]["t>=200"] == 0.5 and ve["distance"]["all"] == pytest.approx(1.3)
+    assert ve["timestep"]["t>=200"] == 0.5 and ve["distance"]["all"] == pytest.approx(1.4)
     assert rows["HAPO (sigma=30)"]["seconds"] == [60, 120]
     assert rows["HAPO (sigma=inf)"]["seconds"] == []
     md = md.splitlines()
     horizon = [x for x in md if x.startswith("| HAPO (sigma=30) | 2 | **")]
-    assert horizon == ["| HAPO (sigma=30) | 2 | **1.000** / 1.100 / 1.200 / 1.300 | **1.000** / "
-                       "1.100 / 1.200 / 1.300 | 1.000 / 1.100 / **0.500** / 1.300 | "
-                       "-0.200 / +0.100 |"]
+    # each figure the mean of its two runs ± their spread, 0.2 / sqrt(2); one run's: no spread
+    four = "1.100 ± 0.141 / 1.200 ± 0.141 / 1.300 ± 0.141 / 1.400 ± 0.141"
+    assert horizon == [f"| HAPO (sigma=30) | 2 | **{four[:5]}**{four[5:]} | **{four[:5]}**"
+                       f"{four[5:]} | 1.100 ± 0.141 / 1.200 ± 0.141 / **0.500** / 1.400 ± 0.141 | "
+                       "-0.300 ± 0.141 / +0.100 ± 0.000 |"]
     assert "| all steps: sigma=inf / per-traj / sigma=30 / distance, 30 |" in md[-4]
     unknown = " | ".join(["- / - / - / -"] * 3)                    # its run without a summary
     assert md[-1] == f"| HAPO (sigma=inf) | 1 | {unknown} | - / - |"
