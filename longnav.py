@@ -2674,7 +2674,7 @@ def table_report(records, summaries, cfg, long):
         return mean_and_std([r["mean"] for r in recs]) if len(recs) > 1 else (
             recs[0]["mean"], recs[0]["std"])
 
-    def known(xs):  # the runs' figures where known: their mean, and ± their n - 1 spread (2+)
+    def known(xs):  # the runs' figures where known: their mean, " ± " their n - 1 spread if 2+
         xs = [x for x in xs if x is not None]
         if not xs:
             return None, ""

@@ -2470,9 +2470,9 @@ def test_the_table_pairs_the_claims_rows_on_the_training_seeds_both_have():
     md = md.splitlines()
     horizon = [x for x in md if x.startswith("| HAPO (sigma=30) | 2 | **")]
     # each figure the mean of its two runs ± their spread, 0.2 / sqrt(2); one run's: no spread
-    four = "1.100 ± 0.141 / 1.200 ± 0.141 / 1.300 ± 0.141 / 1.400 ± 0.141"
-    assert horizon == [f"| HAPO (sigma=30) | 2 | **{four[:5]}**{four[5:]} | **{four[:5]}**"
-                       f"{four[5:]} | 1.100 ± 0.141 / 1.200 ± 0.141 / **0.500** / 1.400 ± 0.141 | "
+    near = "**1.100** ± 0.141 / 1.200 ± 0.141 / 1.300 ± 0.141 / 1.400 ± 0.141"  # all, t < 200
+    far = "1.100 ± 0.141 / 1.200 ± 0.141 / **0.500** / 1.400 ± 0.141"
+    assert horizon == [f"| HAPO (sigma=30) | 2 | {near} | {near} | {far} | "
                        "-0.300 ± 0.141 / +0.100 ± 0.000 |"]
     assert "| all steps: sigma=inf / per-traj / sigma=30 / distance, 30 |" in md[-4]
     unknown = " | ".join(["- / - / - / -"] * 3)                    # its run without a summary
